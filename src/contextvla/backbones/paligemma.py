@@ -1,0 +1,125 @@
+"""PaliGemma (SigLIP + projector + Gemma) as a ContextVLA backbone.
+
+The adapter wraps ``transformers``' ``PaliGemmaForConditionalGeneration`` and exposes what the
+context module needs, as pure functions of their inputs:
+
+- ``embed_images(pixels)``: (N, 3, H, W) in [0, 1] -> (N, P, D) projected image tokens
+  (SigLIP expects [-1, 1]; like openpi we use the projector output without extra scaling).
+- ``embed_text(ids)``: Gemma embeddings (Gemma's own sqrt(D) scaling).
+- ``layers``, ``rotary(h, positions)``, ``final_norm``: the decoder run block by block with the
+  masks and position ids the caller builds (see ``backbones/blocks.py``).
+- ``visual_positions`` / ``text_positions``: position ids for the token layout (1-D here; a
+  backbone with multimodal RoPE returns its own shape, with the sequence as the last dim).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from transformers import PaliGemmaConfig as HFPaliGemmaConfig
+from transformers import PaliGemmaForConditionalGeneration
+
+from ..config import BackboneConfig
+
+
+def hf_config(cfg: BackboneConfig, image_size: int) -> HFPaliGemmaConfig:
+    v, t = cfg.vision, cfg.text
+    num_image_tokens = (image_size // v.patch_size) ** 2
+    return HFPaliGemmaConfig(
+        vision_config=dict(
+            model_type="siglip_vision_model",
+            hidden_size=v.hidden_size,
+            intermediate_size=v.intermediate_size,
+            num_hidden_layers=v.num_hidden_layers,
+            num_attention_heads=v.num_attention_heads,
+            patch_size=v.patch_size,
+            image_size=image_size,
+            projection_dim=t.hidden_size,
+            vision_use_head=False,
+        ),
+        text_config=dict(
+            model_type="gemma",
+            hidden_size=t.hidden_size,
+            intermediate_size=t.intermediate_size,
+            num_hidden_layers=t.num_hidden_layers,
+            num_attention_heads=t.num_attention_heads,
+            num_key_value_heads=t.num_key_value_heads,
+            head_dim=t.head_dim,
+            rope_theta=t.rope_theta,
+            rms_norm_eps=t.rms_norm_eps,
+            vocab_size=cfg.vocab_size,
+            hidden_activation="gelu_pytorch_tanh",
+        ),
+        image_token_index=cfg.vocab_size - 1 if cfg.vocab_size < 257152 else 257152,
+        vocab_size=cfg.vocab_size,
+        projection_dim=t.hidden_size,
+        hidden_size=t.hidden_size,
+    )
+
+
+class PaliGemmaBackbone(nn.Module):
+    def __init__(self, cfg: BackboneConfig, image_size: int, load_pretrained: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        if cfg.pretrained and load_pretrained:
+            self.vlm = PaliGemmaForConditionalGeneration.from_pretrained(cfg.pretrained)
+            self._check_dims(image_size)
+        else:
+            self.vlm = PaliGemmaForConditionalGeneration(hf_config(cfg, image_size))
+        self.vlm.config.text_config.use_bidirectional_attention = False  # we always pass our own masks
+
+    def _check_dims(self, image_size: int) -> None:
+        got = self.vlm.config
+        want = hf_config(self.cfg, image_size)
+        for part in ("text_config", "vision_config"):
+            for key in ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size"):
+                a, b = getattr(getattr(got, part), key), getattr(getattr(want, part), key)
+                if a != b:
+                    raise ValueError(
+                        f"checkpoint {self.cfg.pretrained!r}: {part}.{key}={a} but the config says {b}; "
+                        "use the preset that matches the checkpoint"
+                    )
+
+    # --- parts ------------------------------------------------------------------------------
+    @property
+    def language_model(self) -> nn.Module:
+        return self.vlm.model.language_model
+
+    @property
+    def layers(self) -> nn.ModuleList:
+        return self.language_model.layers
+
+    @property
+    def num_layers(self) -> int:
+        return len(self.layers)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.vlm.config.text_config.hidden_size
+
+    @property
+    def lm_head(self) -> nn.Module:
+        return self.vlm.lm_head
+
+    # --- pure functions ---------------------------------------------------------------------
+    def embed_images(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) in [0, 1] -> (N, P, D)."""
+        dtype = self.vlm.model.vision_tower.embeddings.patch_embedding.weight.dtype
+        return self.vlm.model.get_image_features((pixels * 2.0 - 1.0).to(dtype)).pooler_output
+
+    def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.language_model.embed_tokens(ids)
+
+    def rotary(self, h: torch.Tensor, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.language_model.rotary_emb(h, positions)
+
+    def final_norm(self, h: torch.Tensor) -> torch.Tensor:
+        return self.language_model.norm(h)
+
+    def visual_positions(self, batch: int, start: int, count: int, device: torch.device) -> torch.Tensor:
+        """Positions of ``count`` consecutive visual tokens starting at slot ``start``: (B, count)."""
+        return torch.arange(start, start + count, device=device).expand(batch, count)
+
+    def text_positions(self, start: int, valid: torch.Tensor) -> torch.Tensor:
+        """Text tokens after slot ``start``; valid tokens get consecutive positions: (B, L)."""
+        return start + torch.cumsum(valid.long(), dim=1) - 1 + (~valid).long()

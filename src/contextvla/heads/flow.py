@@ -1,0 +1,112 @@
+"""pi0's action decoder: a Gemma "action expert" sharing attention with the VLM, trained by flow matching.
+
+Per layer i, the expert's tokens (one state token + H noisy-action tokens) attend to the prefix
+keys/values of backbone layer i (whatever ``context.py`` left there: all frames below the
+compress layer, the compressed sequence above it) and to each other; the prefix never attends
+to them. Mask rules (pi0): the state token sees the prefix and itself; action tokens see the
+prefix, the state token and every action token (bidirectional block).
+
+Flow convention (openpi): t ~ Beta(1.5, 1) * 0.999 + 0.001, x_t = t * noise + (1 - t) * actions,
+the expert predicts u = noise - actions; sampling integrates dx/dt = u from t = 1 (pure noise) to
+t = 0 with ``num_inference_steps`` Euler steps. The prefix is computed once and reused (read-only)
+by every step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import GemmaConfig as HFGemmaConfig
+from transformers import GemmaModel
+
+from ..config import ContextVLAConfig
+from ..context import Prefix, run_suffix
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
+    """(B,) times in [0, 1] -> (B, dim) [sin | cos] features with periods spaced geometrically."""
+    if dim % 2:
+        raise ValueError(f"time embedding dim must be even, got {dim}")
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = t.to(torch.float64)[:, None] * (2.0 * math.pi / period)[None, :]
+    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1).to(torch.float32)
+
+
+def expert_config(cfg: ContextVLAConfig) -> HFGemmaConfig:
+    e = cfg.expert
+    return HFGemmaConfig(
+        hidden_size=e.hidden_size, intermediate_size=e.intermediate_size, num_hidden_layers=e.num_hidden_layers,
+        num_attention_heads=e.num_attention_heads, num_key_value_heads=e.num_key_value_heads, head_dim=e.head_dim,
+        rope_theta=e.rope_theta, rms_norm_eps=e.rms_norm_eps, vocab_size=8, hidden_activation="gelu_pytorch_tanh",
+    )
+
+
+class FlowHead(nn.Module):
+    def __init__(self, cfg: ContextVLAConfig):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.expert.hidden_size
+        self.expert = GemmaModel(expert_config(cfg))
+        self.expert.embed_tokens = None  # the expert embeds nothing: its inputs are projections below
+        self.state_proj = nn.Linear(cfg.max_state_dim, w)
+        self.action_in_proj = nn.Linear(cfg.max_action_dim, w)
+        self.action_time_mlp_in = nn.Linear(2 * w, w)
+        self.action_time_mlp_out = nn.Linear(w, w)
+        self.action_out_proj = nn.Linear(w, cfg.max_action_dim)
+
+    # ------------------------------------------------------------------------------------------
+    def _suffix(self, state: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        w = self.cfg.expert.hidden_size
+        dtype = self.state_proj.weight.dtype
+        state_tok = self.state_proj(state.to(dtype))[:, None]
+        act = self.action_in_proj(x_t.to(dtype))
+        temb = sinusoidal_embedding(t, w).to(dtype)[:, None].expand(-1, act.shape[1], -1)
+        act = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([act, temb], dim=-1))))
+        return torch.cat([state_tok, act], dim=1)
+
+    def _self_mask(self, batch: int, device: torch.device) -> torch.Tensor:
+        n = 1 + self.cfg.action_horizon
+        mask = torch.ones(n, n, dtype=torch.bool, device=device)
+        mask[0, 1:] = False  # the state token does not see the actions
+        return mask[None].expand(batch, -1, -1)
+
+    def velocity(self, rotary, prefix: Prefix, state: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor,
+                 checkpoint: bool = False) -> torch.Tensor:
+        """Predicted u = noise - actions for noisy actions x_t (B, H, A) at time t (B,)."""
+        h = self._suffix(state, x_t, t)
+        b, n = h.shape[:2]
+        positions = prefix.next_position[:, None] + torch.arange(n, device=h.device)[None]
+        h, _ = run_suffix(self.expert.layers, rotary, prefix, h, positions, self._self_mask(b, h.device),
+                          checkpoint=checkpoint)
+        return self.action_out_proj(self.expert.norm(h)[:, 1:]).float()
+
+    # ------------------------------------------------------------------------------------------
+    def loss(self, rotary, prefix: Prefix, state: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
+             noise: torch.Tensor | None = None, t: torch.Tensor | None = None,
+             checkpoint: bool = False) -> torch.Tensor:
+        """Masked flow-matching MSE. actions/mask: (B, H, A); mask is 1 for real (step, dim) entries."""
+        b = actions.shape[0]
+        if noise is None:
+            noise = torch.randn_like(actions)
+        if t is None:
+            t = torch.distributions.Beta(1.5, 1.0).sample((b,)).to(actions.device) * 0.999 + 0.001
+        tt = t[:, None, None]
+        x_t = tt * noise + (1.0 - tt) * actions
+        u = noise - actions
+        err = (self.velocity(rotary, prefix, state, x_t, t, checkpoint=checkpoint) - u) ** 2
+        return (err * mask).sum() / mask.sum().clamp(min=1.0)
+
+    @torch.no_grad()
+    def sample(self, rotary, prefix: Prefix, state: torch.Tensor, noise: torch.Tensor,
+               steps: int | None = None) -> torch.Tensor:
+        steps = steps or self.cfg.num_inference_steps
+        x = noise
+        dt = -1.0 / steps
+        for i in range(steps):
+            t = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device)
+            x = x + dt * self.velocity(rotary, prefix, state, x, t)
+        return x

@@ -1,0 +1,241 @@
+"""ContextVLAPolicy: config + backbone + context compression + action head, with LeRobot's API.
+
+Batch keys (see docs/CONTRACTS.md): ``observation.images.<camera>`` float (B, T, C, H, W) in
+[0, 1] (uint8 is accepted and divided by 255), optional ``observation.images.<camera>_is_pad``
+(B, T) bool, ``observation.state`` (B, S), ``action`` (B, H, D), optional ``action_is_pad``
+(B, H), ``task`` list[str]. Values are raw: the policy normalizes on the way in and
+un-normalizes on the way out, with the statistics it was given (saved next to its weights).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+from . import context
+from .backbones.paligemma import PaliGemmaBackbone
+from .config import ContextVLAConfig
+from .heads.flow import FlowHead
+from .history import FrameHistory
+from .normalize import Normalizer, Stats
+from .text import make_tokenizer, tokenize_prompts
+
+IMAGE_KEY = "observation.images.{}"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+CONFIG_NAME, WEIGHTS_NAME, STATS_NAME = "config.json", "model.safetensors", "stats.json"
+
+
+class ContextVLAPolicy(nn.Module):
+    name = "contextvla"
+
+    def __init__(self, config: ContextVLAConfig, stats: Stats | None = None, *, load_backbone_weights: bool = True):
+        super().__init__()
+        if config.action_head != "flow":
+            raise ValueError(f"action_head={config.action_head!r} is not available in this build (only 'flow')")
+        self.config = config
+        self.backbone = PaliGemmaBackbone(config.backbone, config.image_size[0], load_pretrained=load_backbone_weights)
+        self.head = FlowHead(config)
+        self.normalizer = Normalizer(config.normalization, stats,
+                                     dims={STATE_KEY: config.state_dim, ACTION_KEY: config.action_dim})
+        self.tokenizer = make_tokenizer(config.tokenizer)
+        if self.tokenizer.vocab_size > config.backbone.vocab_size:
+            raise ValueError(f"tokenizer {config.tokenizer!r} has {self.tokenizer.vocab_size} ids, more than the "
+                             f"backbone vocabulary ({config.backbone.vocab_size})")
+        self.gradient_checkpointing = False
+        self._history = FrameHistory(config.num_frames, config.frame_stride)
+        self._queue: deque[torch.Tensor] = deque()
+
+    # ------------------------------------------------------------------------------------------
+    # input handling
+    # ------------------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def set_stats(self, stats: Stats) -> None:
+        self.normalizer.set_stats(stats, dims={STATE_KEY: self.config.state_dim, ACTION_KEY: self.config.action_dim})
+        self.normalizer.to(self.device)
+
+    def prepare_observation(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Validate and convert a batch: images (B, T, V, 3, H, W), frame_pad (B, T), state (B, max_S), text."""
+        cfg = self.config
+        t_expected = cfg.num_frames
+        h, w = cfg.image_size
+        device = self.device
+        if "task" not in batch:
+            raise ValueError("batch has no 'task' (list[str], one instruction per sample)")
+        tasks = batch["task"]
+        if isinstance(tasks, str):
+            raise ValueError("batch['task'] must be a list of strings, got a single str")
+        b = len(tasks)
+        views, pads = [], None
+        for cam in cfg.cameras:
+            key = IMAGE_KEY.format(cam)
+            if key not in batch:
+                have = sorted(k for k in batch if k.startswith("observation.images.") and not k.endswith("_is_pad"))
+                raise ValueError(f"batch is missing {key!r} (policy cameras {list(cfg.cameras)}; batch has {have})")
+            img = torch.as_tensor(batch[key])
+            expect = (b, t_expected, 3, h, w)
+            if tuple(img.shape) != expect:
+                raise ValueError(f"{key}: expected shape (B, T, C, H, W) = {expect}, got {tuple(img.shape)}")
+            if img.dtype == torch.uint8:
+                img = img.float() / 255.0
+            elif not img.is_floating_point():
+                raise ValueError(f"{key}: expected float in [0, 1] or uint8, got {img.dtype}")
+            lo, hi = float(img.detach().min()), float(img.detach().max())
+            if not (lo >= 0.0 and hi <= 1.0):
+                raise ValueError(f"{key}: values must lie in [0, 1] (got min {lo:.3g}, max {hi:.3g}); "
+                                 "divide uint8 images by 255")
+            views.append(img.to(device, torch.float32))
+            pad = batch.get(key + "_is_pad")
+            pad = torch.zeros(b, t_expected, dtype=torch.bool) if pad is None else torch.as_tensor(pad).bool()
+            if tuple(pad.shape) != (b, t_expected):
+                raise ValueError(f"{key}_is_pad: expected shape (B, T) = {(b, t_expected)}, got {tuple(pad.shape)}")
+            if pads is not None and not torch.equal(pads, pad.cpu()):
+                raise ValueError(f"{key}_is_pad differs from {IMAGE_KEY.format(cfg.cameras[0])}_is_pad: all cameras "
+                                 "of a frame must be padded together")
+            pads = pad.cpu()
+        if bool(pads[:, -1].any()):
+            raise ValueError("the current (last) frame is marked as padding in *_is_pad")
+        state = self._vector(batch, STATE_KEY, b, cfg.state_dim, cfg.max_state_dim)
+        ids, valid = tokenize_prompts(self.tokenizer, list(tasks), cfg.max_text_len)
+        return {"images": torch.stack(views, dim=2), "frame_pad": pads.to(device), "state": state,
+                "text_ids": ids.to(device), "text_valid": valid.to(device)}
+
+    def _vector(self, batch: Mapping[str, Any], key: str, b: int, dim: int, max_dim: int) -> torch.Tensor:
+        if key not in batch:
+            raise ValueError(f"batch is missing {key!r}")
+        x = torch.as_tensor(batch[key])
+        if tuple(x.shape) != (b, dim):
+            raise ValueError(f"{key}: expected shape (B, {key.split('.')[-1]}_dim) = {(b, dim)}, got {tuple(x.shape)}")
+        x = x.to(self.device, torch.float32)
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{key} contains NaN or inf")
+        x = self.normalizer.normalize(key, x)
+        return torch.nn.functional.pad(x, (0, max_dim - dim))
+
+    def prepare_actions(self, batch: Mapping[str, Any], b: int) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.config
+        if ACTION_KEY not in batch:
+            raise ValueError("batch is missing 'action' (B, H, D) for training")
+        a = torch.as_tensor(batch[ACTION_KEY])
+        expect = (b, cfg.action_horizon, cfg.action_dim)
+        if tuple(a.shape) != expect:
+            hint = f" (action_dim {a.shape[-1]} > configured {cfg.action_dim})" if a.ndim == 3 and a.shape[-1] > cfg.action_dim else ""
+            raise ValueError(f"action: expected shape (B, H, D) = {expect}, got {tuple(a.shape)}{hint}")
+        a = a.to(self.device, torch.float32)
+        if not torch.isfinite(a).all():
+            raise ValueError("action contains NaN or inf")
+        a = torch.nn.functional.pad(self.normalizer.normalize(ACTION_KEY, a), (0, cfg.max_action_dim - cfg.action_dim))
+        mask = torch.zeros(b, cfg.action_horizon, cfg.max_action_dim, device=self.device)
+        mask[..., : cfg.action_dim] = 1.0
+        pad = batch.get("action_is_pad")
+        if pad is not None:
+            pad = torch.as_tensor(pad).bool().to(self.device)
+            if tuple(pad.shape) != (b, cfg.action_horizon):
+                raise ValueError(f"action_is_pad: expected shape {(b, cfg.action_horizon)}, got {tuple(pad.shape)}")
+            mask = mask * (~pad)[..., None]
+        return a, mask
+
+    # ------------------------------------------------------------------------------------------
+    # model
+    # ------------------------------------------------------------------------------------------
+    def encode(self, obs: dict[str, torch.Tensor]) -> context.Prefix:
+        return context.encode(self.backbone, self.config, obs["images"], obs["frame_pad"], obs["text_ids"],
+                              obs["text_valid"])
+
+    def forward(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None,
+                time: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        obs = self.prepare_observation(batch)
+        actions, mask = self.prepare_actions(batch, obs["state"].shape[0])
+        prefix = self.encode(obs)
+        loss = self.head.loss(self.backbone.rotary, prefix, obs["state"], actions, mask, noise=noise, t=time,
+                              checkpoint=self.gradient_checkpointing)
+        return loss, {"loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, H, action_dim) un-normalized actions. The same ``noise`` (B, H, max_action_dim) gives the same actions."""
+        obs = self.prepare_observation(batch)
+        return self.decode(self.encode(obs), obs["state"], noise)
+
+    def decode(self, prefix: context.Prefix, state: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        cfg = self.config
+        b = state.shape[0]
+        shape = (b, cfg.action_horizon, cfg.max_action_dim)
+        if noise is None:
+            noise = torch.randn(shape, device=self.device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise: expected shape (B, H, max_action_dim) = {shape}, got {tuple(noise.shape)}")
+        x = self.head.sample(self.backbone.rotary, prefix, state, noise.to(self.device, torch.float32))
+        return self.normalizer.unnormalize(ACTION_KEY, x[..., : cfg.action_dim])
+
+    # ------------------------------------------------------------------------------------------
+    # deployment: one control step at a time
+    # ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._history.reset()
+        self._queue.clear()
+
+    def push_observation(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        """Add one control step's frames to the history; returns the current multi-frame batch."""
+        frames = {}
+        for cam in self.config.cameras:
+            key = IMAGE_KEY.format(cam)
+            if key not in obs:
+                raise ValueError(f"observation is missing {key!r} (policy cameras {list(self.config.cameras)})")
+            img = torch.as_tensor(obs[key])
+            if img.ndim != 4:
+                raise ValueError(f"{key}: select_action expects one frame per sample (B, C, H, W), got {tuple(img.shape)}")
+            frames[key] = img
+        self._history.push(frames)
+        items, pads = self._history.window()
+        batch: dict[str, Any] = {k: v for k, v in obs.items() if not k.startswith("observation.images.")}
+        b = next(iter(frames.values())).shape[0]
+        for key in frames:
+            batch[key] = torch.stack([it[key] for it in items], dim=1)
+            batch[key + "_is_pad"] = torch.tensor(pads, dtype=torch.bool).expand(b, -1)
+        return batch
+
+    @torch.no_grad()
+    def select_action(self, obs: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
+        """One control step: push the frame, return the next action (B, action_dim)."""
+        batch = self.push_observation(obs)
+        if not self._queue:
+            chunk = self.predict_action_chunk(batch, noise=noise)
+            self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+        return self._queue.popleft()
+
+    # ------------------------------------------------------------------------------------------
+    # persistence
+    # ------------------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> Path:
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        self.config.to_json(d / CONFIG_NAME)
+        save_model(self, str(d / WEIGHTS_NAME))
+        if self.normalizer.stats:
+            (d / STATS_NAME).write_text(json.dumps(self.normalizer.stats, indent=2) + "\n")
+        return d
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
+                        **overrides: Any) -> "ContextVLAPolicy":
+        d = Path(directory)
+        for name in (CONFIG_NAME, WEIGHTS_NAME):
+            if not (d / name).is_file():
+                raise FileNotFoundError(f"{d / name} not found: not a contextvla checkpoint directory")
+        config = ContextVLAConfig.from_json(d / CONFIG_NAME)
+        if overrides:
+            config = config.replace(**overrides)
+        stats = json.loads((d / STATS_NAME).read_text()) if (d / STATS_NAME).is_file() else None
+        policy = cls(config, stats, load_backbone_weights=False)
+        missing, unexpected = load_model(policy, str(d / WEIGHTS_NAME), strict=True, device=str(map_location))
+        return policy.to(map_location)

@@ -1,0 +1,20 @@
+"""Small builders shared by tests."""
+
+import torch
+
+
+def random_batch(cfg, batch_size=2, seed=0, num_frames=None, with_actions=True):
+    g = torch.Generator().manual_seed(seed)
+    t = num_frames or cfg.num_frames
+    h, w = cfg.image_size
+    batch = {f"observation.images.{c}": torch.rand(batch_size, t, 3, h, w, generator=g) for c in cfg.cameras}
+    batch["observation.state"] = torch.randn(batch_size, cfg.state_dim, generator=g)
+    if with_actions:
+        batch["action"] = torch.randn(batch_size, cfg.action_horizon, cfg.action_dim, generator=g)
+    batch["task"] = ["pick up the red cube", "put it back"][:batch_size] + ["x"] * max(0, batch_size - 2)
+    return batch
+
+
+def fixed_noise(cfg, batch_size=2, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(batch_size, cfg.action_horizon, cfg.max_action_dim, generator=g)
