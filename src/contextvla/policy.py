@@ -21,7 +21,7 @@ from torch import nn
 from . import context
 from .backbones.paligemma import PaliGemmaBackbone
 from .config import ContextVLAConfig
-from .heads.flow import FlowHead
+from .heads import build_head
 from .history import FrameHistory
 from .normalize import Normalizer, Stats
 from .text import make_tokenizer, tokenize_prompts
@@ -37,11 +37,9 @@ class ContextVLAPolicy(nn.Module):
 
     def __init__(self, config: ContextVLAConfig, stats: Stats | None = None, *, load_backbone_weights: bool = True):
         super().__init__()
-        if config.action_head != "flow":
-            raise ValueError(f"action_head={config.action_head!r} is not available in this build (only 'flow')")
         self.config = config
         self.backbone = PaliGemmaBackbone(config.backbone, config.image_size[0], load_pretrained=load_backbone_weights)
-        self.head = FlowHead(config)
+        self.head = build_head(config)
         self.normalizer = Normalizer(config.normalization, stats,
                                      dims={STATE_KEY: config.state_dim, ACTION_KEY: config.action_dim})
         self.tokenizer = make_tokenizer(config.tokenizer)
@@ -105,7 +103,7 @@ class ContextVLAPolicy(nn.Module):
         if bool(pads[:, -1].any()):
             raise ValueError("the current (last) frame is marked as padding in *_is_pad")
         state = self._vector(batch, STATE_KEY, b, cfg.state_dim, cfg.max_state_dim)
-        ids, valid = tokenize_prompts(self.tokenizer, list(tasks), cfg.max_text_len)
+        ids, valid = tokenize_prompts(self.tokenizer, self.head.prompts(list(tasks), state), cfg.max_text_len)
         return {"images": torch.stack(views, dim=2), "frame_pad": pads.to(device), "state": state,
                 "text_ids": ids.to(device), "text_valid": valid.to(device)}
 
@@ -156,7 +154,7 @@ class ContextVLAPolicy(nn.Module):
         obs = self.prepare_observation(batch)
         actions, mask = self.prepare_actions(batch, obs["state"].shape[0])
         prefix = self.encode(obs)
-        loss = self.head.loss(self.backbone.rotary, prefix, obs["state"], actions, mask, noise=noise, t=time,
+        loss = self.head.loss(self.backbone, prefix, obs["state"], actions, mask, noise=noise, t=time,
                               checkpoint=self.gradient_checkpointing)
         return loss, {"loss": float(loss.detach())}
 
@@ -167,15 +165,9 @@ class ContextVLAPolicy(nn.Module):
         return self.decode(self.encode(obs), obs["state"], noise)
 
     def decode(self, prefix: context.Prefix, state: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        cfg = self.config
-        b = state.shape[0]
-        shape = (b, cfg.action_horizon, cfg.max_action_dim)
-        if noise is None:
-            noise = torch.randn(shape, device=self.device)
-        elif tuple(noise.shape) != shape:
-            raise ValueError(f"noise: expected shape (B, H, max_action_dim) = {shape}, got {tuple(noise.shape)}")
-        x = self.head.sample(self.backbone.rotary, prefix, state, noise.to(self.device, torch.float32))
-        return self.normalizer.unnormalize(ACTION_KEY, x[..., : cfg.action_dim])
+        """Head output for a computed prefix, un-normalized to (B, H, action_dim)."""
+        x = self.head.predict(self.backbone, prefix, state, noise)
+        return self.normalizer.unnormalize(ACTION_KEY, x[..., : self.config.action_dim])
 
     # ------------------------------------------------------------------------------------------
     # deployment: one control step at a time
@@ -224,6 +216,13 @@ class ContextVLAPolicy(nn.Module):
         if self.normalizer.stats:
             (d / STATS_NAME).write_text(json.dumps(self.normalizer.stats, indent=2) + "\n")
         return d
+
+    @classmethod
+    def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
+        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see ``pretrained.py``."""
+        from .pretrained import load_pi0
+
+        return load_pi0(path_or_repo_id, **overrides)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",

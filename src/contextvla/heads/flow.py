@@ -74,18 +74,22 @@ class FlowHead(nn.Module):
         mask[0, 1:] = False  # the state token does not see the actions
         return mask[None].expand(batch, -1, -1)
 
-    def velocity(self, rotary, prefix: Prefix, state: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor,
+    def prompts(self, tasks: list[str], state: torch.Tensor) -> list[str]:
+        """pi0 reads the bare instruction; the state enters as the expert's state token."""
+        return list(tasks)
+
+    def velocity(self, backbone, prefix: Prefix, state: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor,
                  checkpoint: bool = False) -> torch.Tensor:
         """Predicted u = noise - actions for noisy actions x_t (B, H, A) at time t (B,)."""
         h = self._suffix(state, x_t, t)
         b, n = h.shape[:2]
         positions = prefix.next_position[:, None] + torch.arange(n, device=h.device)[None]
-        h, _ = run_suffix(self.expert.layers, rotary, prefix, h, positions, self._self_mask(b, h.device),
+        h, _ = run_suffix(self.expert.layers, backbone.rotary, prefix, h, positions, self._self_mask(b, h.device),
                           checkpoint=checkpoint)
         return self.action_out_proj(self.expert.norm(h)[:, 1:]).float()
 
     # ------------------------------------------------------------------------------------------
-    def loss(self, rotary, prefix: Prefix, state: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
+    def loss(self, backbone, prefix: Prefix, state: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
              noise: torch.Tensor | None = None, t: torch.Tensor | None = None,
              checkpoint: bool = False) -> torch.Tensor:
         """Masked flow-matching MSE. actions/mask: (B, H, A); mask is 1 for real (step, dim) entries."""
@@ -97,16 +101,22 @@ class FlowHead(nn.Module):
         tt = t[:, None, None]
         x_t = tt * noise + (1.0 - tt) * actions
         u = noise - actions
-        err = (self.velocity(rotary, prefix, state, x_t, t, checkpoint=checkpoint) - u) ** 2
+        err = (self.velocity(backbone, prefix, state, x_t, t, checkpoint=checkpoint) - u) ** 2
         return (err * mask).sum() / mask.sum().clamp(min=1.0)
 
     @torch.no_grad()
-    def sample(self, rotary, prefix: Prefix, state: torch.Tensor, noise: torch.Tensor,
-               steps: int | None = None) -> torch.Tensor:
+    def predict(self, backbone, prefix: Prefix, state: torch.Tensor, noise: torch.Tensor | None = None,
+                steps: int | None = None) -> torch.Tensor:
+        """Normalized actions (B, H, max_action_dim) by Euler integration from ``noise`` at t = 1."""
+        shape = (state.shape[0], self.cfg.action_horizon, self.cfg.max_action_dim)
+        if noise is None:
+            noise = torch.randn(shape, device=state.device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise: expected shape (B, H, max_action_dim) = {shape}, got {tuple(noise.shape)}")
         steps = steps or self.cfg.num_inference_steps
-        x = noise
+        x = noise.to(state.device, torch.float32)
         dt = -1.0 / steps
         for i in range(steps):
             t = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device)
-            x = x + dt * self.velocity(rotary, prefix, state, x, t)
+            x = x + dt * self.velocity(backbone, prefix, state, x, t)
         return x
