@@ -79,10 +79,11 @@ def test_past_hidden_at_block_n_is_causal(tiny_config, change):
 
 def test_compressed_sequence_length(tiny_config):
     policy = make(tiny_config)
-    prefix = prefix_of(policy, random_batch(tiny_config))
+    batch = random_batch(tiny_config)
+    prefix = prefix_of(policy, batch)
     n = tiny_config.compress_layer
     per_frame = context.frame_tokens(tiny_config)
-    text = tiny_config.max_text_len
+    text = max(len(t.encode()) for t in batch["task"]) + 2  # bos + bytes + newline, padded to the longest
     assert prefix.layer_lengths[:n] == [tiny_config.num_frames * per_frame + text] * n
     assert prefix.layer_lengths[n:] == [1 + per_frame + text] * (tiny_config.num_layers - n)
     assert prefix.hidden.shape[1] == 1 + per_frame + text
@@ -148,14 +149,15 @@ def test_gradients_reach_past_pixels_in_contextvla(tiny_config):
 
 def test_drop_discards_the_past_at_block_n(tiny_config):
     policy = make(tiny_config, mode="drop")
-    prefix = prefix_of(policy, random_batch(tiny_config))
-    n, per_frame, text = tiny_config.compress_layer, context.frame_tokens(tiny_config), tiny_config.max_text_len
+    batch = random_batch(tiny_config)
+    prefix = prefix_of(policy, batch)
+    n, per_frame = tiny_config.compress_layer, context.frame_tokens(tiny_config)
+    text = max(len(t.encode()) for t in batch["task"]) + 2
     assert context.CONTEXT not in prefix.kinds.tolist()
     assert prefix.layer_lengths[n:] == [per_frame + text] * (tiny_config.num_layers - n)
     # and drop differs from contextvla only by the context token: same weights, different actions
     ctx = make(tiny_config)
     ctx.load_state_dict(policy.state_dict())
-    batch = random_batch(tiny_config)
     assert not torch.allclose(actions(policy, batch), actions(ctx, batch))
 
 

@@ -51,7 +51,10 @@ def make_tokenizer(name: str) -> ByteTokenizer | HFTokenizer:
 def tokenize_prompts(
     tokenizer: ByteTokenizer | HFTokenizer, tasks: Sequence[str], max_len: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """pi0 prompts -> (ids (B, max_len) long, valid (B, max_len) bool)."""
+    """pi0 prompts -> (ids (B, L) long, valid (B, L) bool), L = the longest prompt in the batch.
+
+    Only padding is trimmed (columns no prompt uses); a prompt longer than ``max_len`` raises.
+    """
     ids = torch.full((len(tasks), max_len), tokenizer.pad_id, dtype=torch.long)
     valid = torch.zeros((len(tasks), max_len), dtype=torch.bool)
     newline = tokenizer.encode("\n")
@@ -66,4 +69,5 @@ def tokenize_prompts(
             )
         ids[b, : len(seq)] = torch.tensor(seq)
         valid[b, : len(seq)] = True
-    return ids, valid
+    longest = int(valid.sum(dim=1).max()) if len(tasks) else 0
+    return ids[:, :longest], valid[:, :longest]
