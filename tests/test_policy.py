@@ -154,3 +154,20 @@ def test_select_action_history_stride_and_queue(tiny_config):
     policy.reset()
     policy.select_action({**frames[5], "observation.state": state, "task": ["go"]})
     assert calls[-1]["observation.images.front_is_pad"].tolist() == [[True, True, False]]
+
+
+def test_gradient_checkpointing_gives_the_same_gradients(tiny_config):
+    torch.manual_seed(0)
+    policy = ContextVLAPolicy(tiny_config)
+    batch = random_batch(tiny_config)
+    noise, t = torch.randn(2, 8, 8), torch.tensor([0.3, 0.7])
+    grads = []
+    for flag in (False, True):
+        policy.zero_grad()
+        policy.gradient_checkpointing = flag
+        loss, _ = policy(batch, noise=noise, time=t)
+        loss.backward()
+        grads.append([p.grad.clone() for p in policy.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)

@@ -95,7 +95,7 @@ def current_slot(cfg: ContextVLAConfig) -> int:
 # the two halves
 # ----------------------------------------------------------------------------------------------
 def encode_past(backbone: nn.Module, cfg: ContextVLAConfig, past_embeds: torch.Tensor,
-                past_pad: torch.Tensor) -> PastCache:
+                past_pad: torch.Tensor, checkpoint: bool = False) -> PastCache:
     """Run past frames through blocks 0..past_layers-1.
 
     past_embeds: (B, T-1, V*P, D) image tokens of the past frames, oldest first.
@@ -112,8 +112,7 @@ def encode_past(backbone: nn.Module, cfg: ContextVLAConfig, past_embeds: torch.T
     cos, sin = backbone.rotary(h, pos)
     kv = []
     for layer in backbone.layers[: cfg.past_layers]:
-        q, k, v = blocks.project(layer, h, cos, sin)
-        h = blocks.finish(layer, h, blocks.attend(q, k, v, mask, blocks.scale_of(layer)))
+        h, k, v = _block(layer, h, cos, sin, mask, None, checkpoint)
         kv.append((k, v))
     context = context_valid = None
     if cfg.mode == "contextvla":
@@ -127,7 +126,7 @@ def encode_past(backbone: nn.Module, cfg: ContextVLAConfig, past_embeds: torch.T
 
 def encode_current(backbone: nn.Module, cfg: ContextVLAConfig, past: PastCache | None,
                    current_embeds: torch.Tensor, text_embeds: torch.Tensor,
-                   text_valid: torch.Tensor) -> Prefix:
+                   text_valid: torch.Tensor, checkpoint: bool = False) -> Prefix:
     """Run [current frame, text] through all blocks, attending to ``past`` below ``past_layers``
     and to the context token from block n on.
 
@@ -159,22 +158,36 @@ def encode_current(backbone: nn.Module, cfg: ContextVLAConfig, past: PastCache |
             mask = _own_mask(kinds, own_valid)
             if i < past_layers:
                 mask = torch.cat([past.valid[:, None, :].expand(-1, h.shape[1], -1), mask], dim=2)
-        q, k, v = blocks.project(layer, h, cos, sin)
         if i < past_layers:
-            k = torch.cat([past.kv[i][0], k], dim=2)
-            v = torch.cat([past.kv[i][1], v], dim=2)
             key_valid = torch.cat([past.valid, own_valid], dim=1)
             lengths.append(past.valid.shape[1] + h.shape[1])
         else:
             key_valid = own_valid
             lengths.append(h.shape[1])
-        h = blocks.finish(layer, h, blocks.attend(q, k, v, mask, blocks.scale_of(layer)))
+        h, k, v = _block(layer, h, cos, sin, mask, past.kv[i] if i < past_layers else None, checkpoint)
         kv.append((k, v))
         valid.append(key_valid)
         if i + 1 == past_layers:
             cos = None  # the past keys end here: rebuild the mask next layer
     return Prefix(kv=kv, valid=valid, hidden=backbone.final_norm(h), hidden_valid=own_valid, kinds=kinds,
                   next_position=next_position, layer_lengths=lengths)
+
+
+def _block(layer: nn.Module, h: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor,
+           past_kv: tuple[torch.Tensor, torch.Tensor] | None, checkpoint: bool):
+    """One backbone block; keys/values of ``past_kv`` (if any) are prepended. Returns (h, k, v) with
+    k, v the keys/values this layer attended over (past + own)."""
+
+    def run(h):
+        q, k, v = blocks.project(layer, h, cos, sin)
+        if past_kv is not None:
+            k = torch.cat([past_kv[0], k], dim=2)
+            v = torch.cat([past_kv[1], v], dim=2)
+        return blocks.finish(layer, h, blocks.attend(q, k, v, mask, blocks.scale_of(layer))), k, v
+
+    if checkpoint and torch.is_grad_enabled():
+        return torch.utils.checkpoint.checkpoint(run, h, use_reentrant=False)
+    return run(h)
 
 
 def _own_mask(kinds: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -196,13 +209,15 @@ def embed_frames(backbone: nn.Module, images: torch.Tensor) -> torch.Tensor:
 
 
 def encode(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, frame_pad: torch.Tensor,
-           text_ids: torch.Tensor, text_valid: torch.Tensor) -> Prefix:
-    """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L)."""
+           text_ids: torch.Tensor, text_valid: torch.Tensor, checkpoint: bool = False) -> Prefix:
+    """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L).
+
+    ``checkpoint``: recompute each block in the backward pass (gradient checkpointing)."""
     if cfg.past_layers == 0:
         images, frame_pad = images[:, -1:], frame_pad[:, -1:]
     embeds = embed_frames(backbone, images)
-    past = encode_past(backbone, cfg, embeds[:, :-1], frame_pad[:, :-1]) if cfg.past_layers else None
-    return encode_current(backbone, cfg, past, embeds[:, -1], backbone.embed_text(text_ids), text_valid)
+    past = encode_past(backbone, cfg, embeds[:, :-1], frame_pad[:, :-1], checkpoint) if cfg.past_layers else None
+    return encode_current(backbone, cfg, past, embeds[:, -1], backbone.embed_text(text_ids), text_valid, checkpoint)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -147,7 +147,7 @@ class ContextVLAPolicy(nn.Module):
     # ------------------------------------------------------------------------------------------
     def encode(self, obs: dict[str, torch.Tensor]) -> context.Prefix:
         return context.encode(self.backbone, self.config, obs["images"], obs["frame_pad"], obs["text_ids"],
-                              obs["text_valid"])
+                              obs["text_valid"], checkpoint=self.gradient_checkpointing and self.training)
 
     def forward(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None,
                 time: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
