@@ -1,8 +1,12 @@
 """Instruction tokenizers.
 
 ``bytes``: a built-in byte-level tokenizer (no download, any UTF-8 text): id = 3 + byte, with
-pad=0, eos=1, bos=2. It is what the tiny/small presets use. Anything else names a Hugging Face
-tokenizer (local directory or hub id), e.g. PaliGemma's ``google/paligemma-3b-pt-224``.
+pad=0, eos=1, bos=2. It is what the tiny/small presets use. ``words``: a built-in word-level
+tokenizer for small from-scratch models (a sentence is ~5x fewer tokens than bytes): lower-cased
+words and punctuation, each hashed (CRC-32) into 509 buckets, ids 3..511; distinct words may
+share an id (harmless for the few fixed instructions of a simulated task suite; use a real
+tokenizer for open-vocabulary language). Anything else names a Hugging Face tokenizer (local
+directory or hub id), e.g. PaliGemma's ``google/paligemma-3b-pt-224``.
 
 Both produce pi0's prompt layout: ``[bos] + tokens(task) + tokens("\\n")``, right-padded to
 ``max_len`` with a validity mask. A prompt longer than ``max_len`` is an error, never truncated.
@@ -10,6 +14,8 @@ Both produce pi0's prompt layout: ``[bos] + tokens(task) + tokens("\\n")``, righ
 
 from __future__ import annotations
 
+import re
+import zlib
 from typing import Sequence
 
 import torch
@@ -25,6 +31,21 @@ class ByteTokenizer:
 
     def decode(self, ids: Sequence[int]) -> str:
         return bytes(i - self.offset for i in ids if i >= self.offset).decode("utf-8", errors="replace")
+
+
+class WordTokenizer:
+    pad_id, eos_id, bos_id = 0, 1, 2
+    offset = 3
+    buckets = 509
+    vocab_size = offset + buckets
+    _split = re.compile(r"[a-z0-9]+|[^a-z0-9\s]")
+
+    def encode(self, text: str) -> list[int]:
+        return [self.offset + zlib.crc32(w.encode("utf-8")) % self.buckets
+                for w in self._split.findall(text.lower())]
+
+    def decode(self, ids: Sequence[int]) -> str:
+        raise ValueError("the 'words' tokenizer hashes words: ids cannot be turned back into text")
 
 
 class HFTokenizer:
@@ -44,12 +65,16 @@ class HFTokenizer:
         return self._tok.decode(list(ids))
 
 
-def make_tokenizer(name: str) -> ByteTokenizer | HFTokenizer:
-    return ByteTokenizer() if name == "bytes" else HFTokenizer(name)
+def make_tokenizer(name: str) -> ByteTokenizer | WordTokenizer | HFTokenizer:
+    if name == "bytes":
+        return ByteTokenizer()
+    if name == "words":
+        return WordTokenizer()
+    return HFTokenizer(name)
 
 
 def tokenize_prompts(
-    tokenizer: ByteTokenizer | HFTokenizer, tasks: Sequence[str], max_len: int
+    tokenizer: ByteTokenizer | WordTokenizer | HFTokenizer, tasks: Sequence[str], max_len: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """pi0 prompts -> (ids (B, L) long, valid (B, L) bool), L = the longest prompt in the batch.
 
