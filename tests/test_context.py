@@ -197,3 +197,13 @@ def test_all_past_padded_masks_the_context_token(tiny_config):
     single.load_state_dict(policy.state_dict())
     # with no valid past the policy behaves as if it had only the current frame
     torch.testing.assert_close(actions(policy, batch), actions(single, batch), atol=1e-4, rtol=1e-4)
+
+
+def test_single_takes_one_frame_or_a_full_window(tiny_config):
+    policy = make(tiny_config, mode="single")
+    batch = random_batch(tiny_config)
+    one = {k: (v[:, -1:] if k.startswith("observation.images.") else v) for k, v in batch.items()}
+    torch.testing.assert_close(actions(policy, batch), actions(policy, one), atol=0, rtol=0)
+    ctx = make(tiny_config)
+    with pytest.raises(ValueError, match=r"expected shape \(B, T, C, H, W\) = \(2, 4, 3, 32, 32\)"):
+        ctx.predict_action_chunk(one)

@@ -1,0 +1,30 @@
+"""LeRobot v3.0 datasets: read, write, multi-frame windows, statistics, dataset/policy checks.
+
+We implement the format with pyarrow + PyAV (no ``lerobot`` dependency); datasets written here
+follow LeRobot's layout exactly so LeRobot's own reader opens them.
+"""
+
+from .compat import check_compatible, compatibility_problems
+from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError
+from .reader import DatasetMeta, LeRobotDataset, resolve_root
+from .stats import RunningStats, compute_stats
+from .windows import MultiFrameDataset, chunk_deltas, clamp_window, frame_deltas
+from .writer import LeRobotWriter
+
+__all__ = [
+    "CODEBASE_VERSION",
+    "SUPPORTED_VERSIONS",
+    "DatasetFormatError",
+    "DatasetMeta",
+    "LeRobotDataset",
+    "LeRobotWriter",
+    "MultiFrameDataset",
+    "RunningStats",
+    "check_compatible",
+    "chunk_deltas",
+    "clamp_window",
+    "compatibility_problems",
+    "compute_stats",
+    "frame_deltas",
+    "resolve_root",
+]
