@@ -1,0 +1,104 @@
+"""``contextvla eval``: evaluate one policy, or compare several on the same seeds.
+
+    contextvla eval --task pnp-twice --policy expert --episodes 20 --out outputs/eval/expert
+    contextvla eval --task pnp-twice --policy expert --policy random --policy nn:data/pnp \\
+        --policy runs/ctx/checkpoint --episodes 20 --seed 0 --out outputs/eval/cmp --videos 2
+    contextvla eval --task libero_spatial:0 --policy runs/libero/checkpoint --episodes 50 --resize
+
+``--policy`` is ``expert``, ``random``, ``nn:<LeRobot dataset dir>`` (the last-frame nearest-
+neighbour baseline) or a checkpoint directory; give it several times for comparison mode
+(one Markdown table + a bar chart with 95% intervals, every policy on the same seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _kv(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        value = json.loads(v)
+    except json.JSONDecodeError:
+        value = v
+    return k.strip(), value
+
+
+def _camera_map(text: str) -> dict[str, str]:
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        if "=" not in part:
+            raise argparse.ArgumentTypeError(f"--camera-map: expected POLICY_CAM=ENV_CAM[,...], got {part!r}")
+        a, b = part.split("=", 1)
+        out[a.strip()] = b.strip()
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True,
+                   help="built-in task (pnp-twice, cover-stack, clench, pick-place) or libero_<suite>[:<task id>]")
+    p.add_argument("--policy", action="append", required=True, metavar="SPEC",
+                   help="expert | random | nn:<dataset dir> | <checkpoint dir>; repeat to compare")
+    p.add_argument("--name", action="append", default=None, metavar="NAME",
+                   help="display name per --policy (same order)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per policy (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i (default 0)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default outputs/eval/<task>)")
+    p.add_argument("--videos", type=int, default=2, help="mp4 videos of the first N episodes (default 2)")
+    p.add_argument("--video-cameras", default="front", help="front | wrist | front,wrist | all (side by side)")
+    p.add_argument("--max-steps", type=int, default=None, help="override the task's episode length")
+    p.add_argument("--image-size", type=int, default=None, help="env image size (square)")
+    p.add_argument("--env-arg", action="append", type=_kv, default=[], metavar="KEY=VALUE",
+                   help="extra env constructor argument (JSON value), e.g. fast_render=true")
+    p.add_argument("--policy-arg", action="append", type=_kv, default=[], metavar="KEY=VALUE",
+                   help="option for every nn:/checkpoint policy (JSON value): nn: use_state=false, chunk=10, "
+                        "n_action_steps=5; checkpoint: config overrides, e.g. n_action_steps=1")
+    p.add_argument("--camera-map", type=_camera_map, default=None, metavar="PCAM=ECAM,...",
+                   help="policy camera name -> env camera name, e.g. base_0_rgb=front,left_wrist_0_rgb=wrist")
+    p.add_argument("--resize", action="store_true", help="resize env images to the policy's image size")
+    p.add_argument("--device", default=None, help="torch device for checkpoints (default cpu)")
+    p.add_argument("--workers", type=int, default=1, help="episodes in parallel processes (default 1)")
+    p.add_argument("--no-check", action="store_true", help="skip the env/policy convention checks")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .compare import compare
+    from .harness import IncompatiblePolicyError, evaluate
+
+    env_kwargs = dict(args.env_arg or [])
+    if args.image_size is not None:
+        env_kwargs["image_size"] = args.image_size
+    out = args.out or Path("outputs") / "eval" / args.task.replace(":", "_")
+    if args.name is not None and len(args.name) != len(args.policy):
+        print(f"error: {len(args.name)} --name for {len(args.policy)} --policy", file=sys.stderr)
+        return 2
+    common = dict(episodes=args.episodes, seed=args.seed, videos=args.videos, video_cameras=args.video_cameras,
+                  max_steps=args.max_steps, progress=not args.no_progress, check=not args.no_check,
+                  camera_map=args.camera_map, resize=args.resize, policy_kwargs=dict(args.policy_arg or []),
+                  device=args.device, workers=args.workers)
+    try:
+        if len(args.policy) == 1:
+            res = evaluate(args.policy[0], args.task, out_dir=out, env_kwargs=env_kwargs,
+                           policy_name=args.name[0] if args.name else None, task_name=args.task, **common)
+            print(res.line())
+            print(f"wrote {out / 'results.json'}, {out / 'episodes.csv'}"
+                  + (f", {min(args.videos, args.episodes)} video(s) in {out / 'videos'}" if args.videos else ""))
+        else:
+            compare(args.policy, args.task, out_dir=out, env_kwargs=env_kwargs, names=args.name,
+                    task_name=args.task, **common)
+            print((out / "comparison.md").read_text())
+            print(f"wrote {out / 'comparison.md'}, {out / 'comparison.png'} and one folder per policy in {out}")
+    except IncompatiblePolicyError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except (FileNotFoundError, KeyError, ValueError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0

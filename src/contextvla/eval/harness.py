@@ -1,0 +1,716 @@
+"""The evaluation harness: run a policy on a task for N seeded episodes and report.
+
+What one evaluation does (see docs/CONTRACTS.md for the env and policy interfaces):
+
+- Episode ``i`` uses seed ``seed + i`` (the same seeds for every policy compared). Before each
+  episode the harness seeds Python's, NumPy's and torch's global RNGs with that seed (so a
+  stochastic policy, e.g. flow-matching noise, replays identically), calls
+  ``env.reset(seed=seed + i)`` and then ``policy.reset()``.
+- Every control step it converts the env observation (uint8 HWC images, float state, str task)
+  to the policy's (float (1, C, H, W) in [0, 1], (1, S), [task]) and calls
+  ``policy.select_action`` -- every step, so frame-history buffering and action-chunk execution
+  (``n_action_steps``) run exactly as at deployment. The episode ends when the env reports
+  ``terminated`` or ``truncated``, or after ``max_episode_steps`` control steps.
+- Before the first episode it checks the env and the policy agree: declared conventions (image
+  orientation, gripper sign, action space, fps; :func:`check_conventions`), the action and state
+  dimensions, the cameras and image size the policy needs. A mismatch raises
+  :class:`IncompatiblePolicyError` naming both sides, instead of a silently wrong success rate.
+- Reported: success and partial-success rates with 95% Wilson intervals, mean episode length,
+  policy latency per ``select_action`` call (median / p90 over all calls, and over the calls that
+  computed a new chunk when the policy exposes its action queue), wall time. Written to
+  ``out_dir``: ``results.json``, ``episodes.csv``, ``videos/episode_XXX_seedN.mp4`` for the
+  first ``videos`` episodes.
+- ``workers > 1`` runs episodes in that many spawned processes (the env and the policy must then
+  be given as names/specs or picklable factories, each worker builds its own); results are
+  identical to a serial run for policies that are deterministic given the seeded RNGs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import platform
+import random
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from .stats import latency_summary, rate_summary
+from .video import IMAGE_PREFIX, VideoWriter, tile_cameras
+
+STATE_KEY = "observation.state"
+CONVENTION_KEYS = ("image_orientation", "gripper", "action_space", "fps")
+
+EnvLike = Any  # a gymnasium.Env following CONTRACTS.md, an env name, or a factory () -> env
+PolicyLike = Any  # an object with reset()/select_action(), a spec string, or a factory (env) -> policy
+
+
+class IncompatiblePolicyError(ValueError):
+    """The policy cannot be run on this env as configured (dimensions, cameras, image size)."""
+
+
+class ConventionMismatchError(IncompatiblePolicyError):
+    """The env and the policy declare different conventions (image orientation, gripper, ...)."""
+
+
+class EnvContractError(TypeError):
+    """The env's observations or info do not follow docs/CONTRACTS.md."""
+
+
+# ----------------------------------------------------------------------------------------------
+# env lookup
+# ----------------------------------------------------------------------------------------------
+def make_env(name: str, **kwargs: Any):
+    """An env by name: ``libero_<suite>[:<task_id>]`` -> the LIBERO adapter, else a built-in task."""
+    if name.startswith("libero_"):
+        from contextvla.sim.libero import make_libero_env
+
+        return make_libero_env(name, **kwargs)
+    try:
+        from contextvla.sim import make_env as make_builtin
+    except ImportError as e:  # the built-in tasks are an optional part (the `sim` extra)
+        raise ImportError(f"cannot create task {name!r}: contextvla.sim.make_env is unavailable ({e}); "
+                          "install the sim extra (pip install 'contextvla[sim]')") from e
+    return make_builtin(name, **kwargs)
+
+
+def _build_env(env: EnvLike, env_kwargs: Mapping[str, Any] | None):
+    """(env, created_here)."""
+    if isinstance(env, str):
+        return make_env(env, **dict(env_kwargs or {})), True
+    if callable(env) and not hasattr(env, "step"):
+        return env(), True
+    if env_kwargs:
+        raise ValueError("env_kwargs only apply when the env is given by name")
+    return env, False
+
+
+def _build_policy(policy: PolicyLike, env, device: str | None, policy_kwargs: Mapping[str, Any] | None = None):
+    """(policy, default name)."""
+    if isinstance(policy, str):
+        from .policies import load_policy
+
+        kwargs = {} if policy in ("random", "expert") else dict(policy_kwargs or {})  # options are for nn:/checkpoints
+        return load_policy(policy, env=env, device=device, **kwargs)
+    if callable(policy) and not hasattr(policy, "select_action"):
+        p = policy(env)
+        return p, _policy_name(p)
+    return policy, _policy_name(policy)
+
+
+def _policy_name(policy: Any) -> str:
+    return str(getattr(policy, "name", None) or type(policy).__name__)
+
+
+def _task_name(env: Any, given: str | None) -> str:
+    if given:
+        return given
+    for attr in ("task_name", "name"):
+        v = getattr(env, attr, None)
+        if isinstance(v, str):
+            return v
+    spec = getattr(env, "spec", None)
+    return getattr(spec, "id", None) or type(env).__name__
+
+
+# ----------------------------------------------------------------------------------------------
+# checks
+# ----------------------------------------------------------------------------------------------
+def conventions_of(obj: Any) -> dict[str, Any]:
+    """Declared conventions of an env or a policy as a plain dict (undeclared keys left out).
+
+    Looks at ``obj.conventions`` (env) and ``obj.config.conventions`` (policy); either may be a dict
+    or a dataclass such as :class:`contextvla.config.ConventionsConfig`.
+    """
+    conv = getattr(obj, "conventions", None)
+    if conv is None:
+        conv = getattr(getattr(obj, "config", None), "conventions", None)
+    if conv is None:
+        return {}
+    if dataclasses.is_dataclass(conv) and not isinstance(conv, type):
+        conv = dataclasses.asdict(conv)
+    if not isinstance(conv, Mapping):
+        return {}
+    return {k: v for k, v in conv.items() if v is not None}
+
+
+def _norm(value: Any) -> Any:
+    if isinstance(value, str):
+        return "".join(value.lower().split())
+    return value
+
+
+def check_conventions(env_conventions: Mapping[str, Any], policy_conventions: Mapping[str, Any]) -> None:
+    """Raise :class:`ConventionMismatchError` where both sides declare a key with different values.
+
+    Compared keys: ``image_orientation``, ``gripper``, ``action_space``, ``fps`` (and any other key
+    both declare). Strings compare case- and whitespace-insensitively, fps to 1e-3.
+    """
+    problems = []
+    for key in sorted(set(env_conventions) & set(policy_conventions)):
+        e, p = env_conventions[key], policy_conventions[key]
+        if e is None or p is None:
+            continue
+        if key == "fps":
+            same = math.isclose(float(e), float(p), abs_tol=1e-3)
+        else:
+            same = _norm(e) == _norm(p)
+        if not same:
+            problems.append(f"{key}: env {e!r} vs policy {p!r}")
+    if problems:
+        raise ConventionMismatchError(
+            "the env and the policy disagree on conventions -- " + "; ".join(problems)
+            + ". Fix the env options (e.g. image transform), retrain/convert the data, or pass "
+              "check=False / --no-check if you know the difference is harmless."
+        )
+
+
+def check_env_observation(obs: Mapping[str, Any], info: Mapping[str, Any], cameras: Sequence[str]) -> None:
+    """Validate one reset observation and info against CONTRACTS.md (clear errors)."""
+    if not isinstance(obs, Mapping):
+        raise EnvContractError(f"env observation must be a dict, got {type(obs).__name__}")
+    for cam in cameras:
+        key = IMAGE_PREFIX + cam
+        if key not in obs:
+            raise EnvContractError(f"env observation has no {key!r} (env.cameras = {tuple(cameras)})")
+        img = np.asarray(obs[key])
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise EnvContractError(f"{key}: expected uint8 (H, W, 3), got {img.dtype} {img.shape}")
+    if STATE_KEY not in obs:
+        raise EnvContractError(f"env observation has no {STATE_KEY!r}")
+    if np.asarray(obs[STATE_KEY]).ndim != 1:
+        raise EnvContractError(f"{STATE_KEY}: expected a 1-D vector, got shape {np.asarray(obs[STATE_KEY]).shape}")
+    if not isinstance(obs.get("task"), str):
+        raise EnvContractError("env observation has no 'task' string")
+    if "success" not in info:
+        raise EnvContractError("env info has no 'success' entry")
+
+
+def _policy_cameras(policy: Any) -> tuple[str, ...] | None:
+    cams = getattr(getattr(policy, "config", None), "cameras", None)
+    return tuple(cams) if cams else None
+
+
+def check_compatibility(env: Any, policy: Any, obs: Mapping[str, Any], camera_map: Mapping[str, str],
+                        resize: bool) -> None:
+    """Dimensions, cameras and image size (raises :class:`IncompatiblePolicyError`)."""
+    cfg = getattr(policy, "config", None)
+    shape = getattr(getattr(env, "action_space", None), "shape", None)
+    env_adim = int(shape[0]) if shape else None
+    p_adim = getattr(cfg, "action_dim", None)
+    if env_adim is not None and p_adim is not None and int(p_adim) != env_adim:
+        raise IncompatiblePolicyError(f"action dimension: env {env_adim} vs policy {p_adim}")
+    s_dim = int(np.asarray(obs[STATE_KEY]).shape[0])
+    p_sdim = getattr(cfg, "state_dim", None)
+    if p_sdim is not None and int(p_sdim) != s_dim:
+        raise IncompatiblePolicyError(f"state dimension: env {s_dim} vs policy {p_sdim}")
+    p_cams = _policy_cameras(policy)
+    if p_cams:
+        env_cams = tuple(getattr(env, "cameras", ()))
+        missing = [c for c in p_cams if camera_map.get(c, c) not in env_cams]
+        if missing:
+            raise IncompatiblePolicyError(
+                f"the policy needs camera(s) {missing} that the env does not have (env cameras {env_cams}); "
+                "map them with camera_map / --camera-map POLICY_CAM=ENV_CAM")
+        size = getattr(cfg, "image_size", None)
+        if size is not None and not resize:
+            for c in p_cams:
+                h, w = np.asarray(obs[IMAGE_PREFIX + camera_map.get(c, c)]).shape[:2]
+                if (h, w) != tuple(size):
+                    raise IncompatiblePolicyError(
+                        f"camera {camera_map.get(c, c)!r}: env images are {h}x{w}, the policy expects "
+                        f"{size[0]}x{size[1]}; create the env with that image size, or pass resize=True / --resize")
+
+
+# ----------------------------------------------------------------------------------------------
+# observation conversion
+# ----------------------------------------------------------------------------------------------
+def to_policy_observation(obs: Mapping[str, Any], cameras: Sequence[str] | None = None,
+                          camera_map: Mapping[str, str] | None = None,
+                          image_size: tuple[int, int] | None = None,
+                          device: torch.device | str | None = None) -> dict[str, Any]:
+    """env obs -> policy obs (CONTRACTS.md): images float (1, C, H, W) in [0, 1], state (1, S), task [str].
+
+    ``cameras``: the policy-side camera names to pass (default: every image in ``obs``);
+    ``camera_map``: policy camera -> env camera; ``image_size``: (H, W) to resize to (bilinear,
+    antialiased) when the env's differs.
+    """
+    camera_map = dict(camera_map or {})
+    if cameras is None:
+        cameras = [k[len(IMAGE_PREFIX):] for k in obs if k.startswith(IMAGE_PREFIX)]
+    out: dict[str, Any] = {}
+    for cam in cameras:
+        arr = np.ascontiguousarray(obs[IMAGE_PREFIX + camera_map.get(cam, cam)])
+        img = torch.from_numpy(arr).permute(2, 0, 1).unsqueeze(0).to(torch.float32).div_(255.0)
+        if image_size is not None and tuple(img.shape[-2:]) != tuple(image_size):
+            img = torch.nn.functional.interpolate(img, size=tuple(image_size), mode="bilinear",
+                                                  align_corners=False, antialias=True).clamp_(0.0, 1.0)
+        out[IMAGE_PREFIX + cam] = img.to(device) if device is not None else img
+    state = torch.from_numpy(np.asarray(obs[STATE_KEY], dtype=np.float32).copy()).unsqueeze(0)
+    out[STATE_KEY] = state.to(device) if device is not None else state
+    out["task"] = [str(obs["task"])]
+    return out
+
+
+def _to_numpy_action(action: Any, dim: int | None) -> np.ndarray:
+    if isinstance(action, torch.Tensor):
+        action = action.detach().to("cpu", torch.float32).numpy()
+    a = np.asarray(action, dtype=np.float32)
+    if a.ndim == 2 and a.shape[0] == 1:
+        a = a[0]
+    if a.ndim != 1 or (dim is not None and a.shape[0] != dim):
+        raise IncompatiblePolicyError(f"select_action must return (1, D) with D = {dim}, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise FloatingPointError(f"the policy returned a non-finite action: {a}")
+    return a
+
+
+def _queue_empty(policy: Any) -> bool | None:
+    """Whether the policy will compute a new chunk on this call (None: cannot tell)."""
+    q = getattr(policy, "_queue", None)
+    if q is None:
+        q = getattr(policy, "action_queue", None)
+    try:
+        return None if q is None else len(q) == 0
+    except TypeError:
+        return None
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+# ----------------------------------------------------------------------------------------------
+# results
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeResult:
+    episode: int
+    seed: int
+    success: bool
+    partial_success: bool
+    length: int  # control steps the policy took
+    reward: float
+    terminated: bool
+    truncated: bool
+    policy_calls: int
+    latency_median_ms: float
+    wall_s: float
+    video: str | None = None  # path relative to the evaluation's out_dir
+
+
+CSV_FIELDS = [f.name for f in dataclasses.fields(EpisodeResult)]
+
+
+@dataclass
+class EvalResult:
+    task: str
+    policy: str
+    seed: int
+    episodes: list[EpisodeResult]
+    latencies_ms: list[float] = field(default_factory=list, repr=False)
+    replan_latencies_ms: list[float] = field(default_factory=list, repr=False)
+    wall_s: float = 0.0
+    env_info: dict[str, Any] = field(default_factory=dict)
+    policy_info: dict[str, Any] = field(default_factory=dict)
+    out_dir: str | None = None
+
+    @property
+    def successes(self) -> list[bool]:
+        return [e.success for e in self.episodes]
+
+    @property
+    def partial_successes(self) -> list[bool]:
+        return [e.partial_success for e in self.episodes]
+
+    @property
+    def success_rate(self) -> float:
+        return rate_summary(self.successes)["rate"]  # type: ignore[return-value]
+
+    def summary(self) -> dict[str, Any]:
+        lengths = [e.length for e in self.episodes]
+        return {
+            "task": self.task,
+            "policy": self.policy,
+            "episodes": len(self.episodes),
+            "seeds": [e.seed for e in self.episodes],
+            "success": rate_summary(self.successes),
+            "partial_success": rate_summary(self.partial_successes),
+            "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
+            "latency_ms": latency_summary(self.latencies_ms),
+            "replan_latency_ms": latency_summary(self.replan_latencies_ms) if self.replan_latencies_ms else None,
+            "wall_s": self.wall_s,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        d = self.summary()
+        d["env"] = self.env_info
+        d["policy_info"] = self.policy_info
+        d["versions"] = _versions()
+        d["per_episode"] = [dataclasses.asdict(e) for e in self.episodes]
+        return d
+
+    def write(self, out_dir: str | Path) -> Path:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(_jsonable(self.to_dict()), indent=2) + "\n")
+        with open(out / "episodes.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+            w.writeheader()
+            for e in self.episodes:
+                w.writerow(dataclasses.asdict(e))
+        self.out_dir = str(out)
+        return out
+
+    def line(self) -> str:
+        s = self.summary()
+        su, pa, lat = s["success"], s["partial_success"], s["latency_ms"]
+        return (f"{self.policy} on {self.task}: success {su['k']}/{su['n']} = {100 * su['rate']:.0f}% "
+                f"[{100 * su['ci95'][0]:.0f}, {100 * su['ci95'][1]:.0f}], partial {pa['k']}/{pa['n']} "
+                f"[{100 * pa['ci95'][0]:.0f}, {100 * pa['ci95'][1]:.0f}], mean length {s['mean_length']:.1f}, "
+                f"latency median {lat['median_ms']:.2f} ms / p90 {lat['p90_ms']:.2f} ms")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.generic,)):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    return str(x)
+
+
+def _versions() -> dict[str, str]:
+    v = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    try:
+        import contextvla
+
+        v["contextvla"] = contextvla.__version__
+    except Exception:  # pragma: no cover
+        pass
+    for mod in ("mujoco", "gymnasium", "robosuite"):
+        m = __import__("sys").modules.get(mod)
+        if m is not None and hasattr(m, "__version__"):
+            v[mod] = str(m.__version__)
+    v["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "")
+    return v
+
+
+def env_description(env: Any) -> dict[str, Any]:
+    space = getattr(env, "action_space", None)
+    d: dict[str, Any] = {
+        "cameras": list(getattr(env, "cameras", ())),
+        "fps": getattr(env, "fps", None),
+        "max_episode_steps": getattr(env, "max_episode_steps", None),
+        "task_description": getattr(env, "task_description", None),
+        "conventions": conventions_of(env),
+    }
+    if space is not None and getattr(space, "shape", None):
+        d["action_dim"] = int(space.shape[0])
+    extra = getattr(env, "describe", None)
+    if callable(extra):
+        d.update(extra())
+    return d
+
+
+# ----------------------------------------------------------------------------------------------
+# one episode
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class _Run:
+    """Everything an episode needs besides its seed (built once per process)."""
+
+    env: Any
+    policy: Any
+    max_steps: int
+    camera_map: dict[str, str]
+    policy_cameras: tuple[str, ...] | None
+    image_size: tuple[int, int] | None
+    device: Any
+    video_cameras: tuple[str, ...]
+    fps: float
+    check: bool = True
+    resize: bool = False
+    checked: bool = False
+
+
+def run_episode(run: _Run, episode: int, seed: int, video_path: Path | None = None
+                ) -> tuple[EpisodeResult, list[float], list[float]]:
+    """One seeded episode: (result, per-call latencies in ms, latencies of the chunk-computing calls)."""
+    env, policy = run.env, run.policy
+    shape = getattr(getattr(env, "action_space", None), "shape", None)
+    adim = int(shape[0]) if shape else None
+    t_start = time.perf_counter()
+    seed_everything(seed)
+    obs, info = env.reset(seed=seed)
+    if not run.checked:
+        _first_observation_checks(run, obs, info)
+    policy.reset()
+    writer = VideoWriter(video_path, run.fps) if video_path is not None else None
+    latencies: list[float] = []
+    replans: list[float] = []
+    reward_sum, terminated, truncated, steps = 0.0, False, False, 0
+    try:
+        if writer is not None:
+            writer.add(tile_cameras(obs, run.video_cameras))
+        with torch.inference_mode():
+            while steps < run.max_steps:
+                pobs = to_policy_observation(obs, run.policy_cameras, run.camera_map, run.image_size, run.device)
+                will_plan = _queue_empty(policy)
+                t0 = time.perf_counter()
+                action = _to_numpy_action(policy.select_action(pobs), adim)
+                dt = (time.perf_counter() - t0) * 1e3
+                latencies.append(dt)
+                if will_plan:
+                    replans.append(dt)
+                obs, reward, terminated, truncated, info = env.step(action)
+                steps += 1
+                reward_sum += float(reward)
+                if writer is not None:
+                    writer.add(tile_cameras(obs, run.video_cameras))
+                if terminated or truncated:
+                    break
+    finally:
+        if writer is not None:
+            writer.close()
+    success = bool(info.get("success", False))
+    result = EpisodeResult(
+        episode=episode, seed=seed, success=success,
+        partial_success=bool(info.get("partial_success", False)) or success,
+        length=steps, reward=reward_sum, terminated=bool(terminated), truncated=bool(truncated),
+        policy_calls=len(latencies),
+        latency_median_ms=float(np.median(latencies)) if latencies else float("nan"),
+        wall_s=time.perf_counter() - t_start,
+        video=str(video_path) if video_path is not None else None,
+    )
+    return result, latencies, replans
+
+
+def _prepare(env: Any, policy: Any, *, check: bool, camera_map: Mapping[str, str] | None, resize: bool,
+             max_steps: int | None, video_cameras: str | Sequence[str], device: Any) -> _Run:
+    """The per-process episode settings (the checks needing an observation run on the first reset)."""
+    env_cams = tuple(getattr(env, "cameras", ()))
+    p_cams = _policy_cameras(policy)
+    size = getattr(getattr(policy, "config", None), "image_size", None)
+    if isinstance(video_cameras, str):
+        video_cameras = env_cams if video_cameras == "all" else tuple(c.strip() for c in video_cameras.split(","))
+    video_cameras = tuple(c for c in video_cameras if c in env_cams) or env_cams[:1]
+    limit = getattr(env, "max_episode_steps", None)
+    if max_steps is None:
+        if limit is None:
+            raise ValueError("the env has no max_episode_steps: pass max_steps")
+        max_steps = int(limit)
+    if device is None:
+        device = getattr(policy, "device", None)
+        if not isinstance(device, (torch.device, str)):
+            device = None
+    return _Run(env=env, policy=policy, max_steps=int(max_steps), camera_map=dict(camera_map or {}),
+                policy_cameras=p_cams, image_size=tuple(size) if (resize and size is not None) else None,
+                device=device, video_cameras=tuple(video_cameras),
+                fps=float(getattr(env, "fps", 20.0) or 20.0), check=check, resize=resize)
+
+
+def _first_observation_checks(run: _Run, obs: Mapping[str, Any], info: Mapping[str, Any]) -> None:
+    env, policy = run.env, run.policy
+    env_cams = tuple(getattr(env, "cameras", ())) or tuple(
+        k[len(IMAGE_PREFIX):] for k in obs if k.startswith(IMAGE_PREFIX))
+    check_env_observation(obs, info, env_cams)
+    if not run.video_cameras:
+        run.video_cameras = env_cams[:1]
+    if run.check:
+        env_conv, pol_conv = conventions_of(env), conventions_of(policy)
+        if not env_conv:
+            warnings.warn("the env declares no conventions: nothing to check against the policy", stacklevel=3)
+        elif not pol_conv and getattr(policy, "config", None) is not None:
+            warnings.warn(f"policy {_policy_name(policy)!r} declares no conventions: they are not checked",
+                          stacklevel=3)
+        check_conventions(env_conv, pol_conv)
+        check_compatibility(env, policy, obs, run.camera_map, run.resize)
+    run.checked = True
+
+
+# ----------------------------------------------------------------------------------------------
+# worker processes
+# ----------------------------------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(env: EnvLike, env_kwargs: Mapping[str, Any] | None, policy: PolicyLike,
+                 policy_kwargs: Mapping[str, Any] | None, prep: dict[str, Any], threads: int) -> None:
+    torch.set_num_threads(max(1, threads))
+    e, _ = _build_env(env, env_kwargs)
+    p, name = _build_policy(policy, e, prep.get("device"), policy_kwargs)
+    _WORKER["run"] = run = _prepare(e, p, **prep)
+    _WORKER["meta"] = (name, _task_name(e, env if isinstance(env, str) else None), env_description(e),
+                       _policy_info(p, run))
+
+
+def _worker_episode(episode: int, seed: int, video_path: str | None):
+    out = run_episode(_WORKER["run"], episode, seed, Path(video_path) if video_path else None)
+    return out, _WORKER["meta"]
+
+
+# ----------------------------------------------------------------------------------------------
+# the entry point
+# ----------------------------------------------------------------------------------------------
+def evaluate(
+    policy: PolicyLike,
+    env: EnvLike,
+    *,
+    episodes: int = 20,
+    seed: int = 0,
+    out_dir: str | Path | None = None,
+    videos: int = 2,
+    video_cameras: str | Sequence[str] = "front",
+    max_steps: int | None = None,
+    progress: bool = True,
+    policy_name: str | None = None,
+    task_name: str | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    policy_kwargs: Mapping[str, Any] | None = None,
+    check: bool = True,
+    camera_map: Mapping[str, str] | None = None,
+    resize: bool = False,
+    device: str | torch.device | None = None,
+    workers: int = 1,
+) -> EvalResult:
+    """Evaluate ``policy`` on ``env`` for ``episodes`` episodes with seeds ``seed .. seed + episodes - 1``.
+
+    ``policy``: an object with ``reset()`` / ``select_action(obs)``, a spec string for
+    :func:`contextvla.eval.policies.load_policy` (``random``, ``expert``, ``nn:<dataset>``, a
+    checkpoint directory), or a factory ``(env) -> policy``. ``env``: a CONTRACTS.md env, a task
+    name for :func:`make_env` (with ``env_kwargs``), or a factory ``() -> env``; an env created here
+    is closed at the end. ``policy_kwargs`` go to :func:`~contextvla.eval.policies.load_policy` for a
+    spec string (``nn:`` options, checkpoint config overrides such as ``n_action_steps``). ``video_cameras``: ``"front"``, a comma-separated list, or ``"all"``
+    (side by side). ``check=False`` skips the convention/compatibility checks. Files go to
+    ``out_dir`` when given.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    out = Path(out_dir) if out_dir is not None else None
+    seeds = [seed + i for i in range(episodes)]
+    video_paths = [
+        (out / "videos" / f"episode_{i:03d}_seed{s}.mp4") if (out is not None and i < videos) else None
+        for i, s in enumerate(seeds)
+    ]
+    prep = dict(check=check, camera_map=camera_map, resize=resize, max_steps=max_steps,
+                video_cameras=video_cameras, device=device)
+    t0 = time.perf_counter()
+    results: list[EpisodeResult | None] = [None] * episodes
+    all_lat: list[list[float]] = [[] for _ in range(episodes)]
+    all_replan: list[list[float]] = [[] for _ in range(episodes)]
+    workers = max(1, min(int(workers), episodes))
+
+    if workers == 1:
+        e, own_env = _build_env(env, env_kwargs)
+        try:
+            p, default_name = _build_policy(policy, e, device, policy_kwargs)
+            name = policy_name or default_name
+            task = _task_name(e, task_name if task_name else (env if isinstance(env, str) else None))
+            run = _prepare(e, p, **prep)
+            env_info, policy_info = env_description(e), _policy_info(p, run)
+            was_training = isinstance(p, torch.nn.Module) and p.training
+            if was_training:
+                p.eval()  # dropout off etc.; restored below (evaluation in the middle of training)
+            bar = _progress(progress, episodes, f"{name} on {task}")
+            try:
+                for i, s in enumerate(seeds):
+                    results[i], all_lat[i], all_replan[i] = run_episode(run, i, s, video_paths[i])
+                    _tick(bar, results)
+            finally:
+                _close(bar)
+                if was_training:
+                    p.train()
+        finally:
+            if own_env and hasattr(e, "close"):
+                e.close()
+    else:
+        if not (isinstance(env, str) or (callable(env) and not hasattr(env, "step"))):
+            raise ValueError("workers > 1 needs the env as a name or a picklable factory, not an instance")
+        if not (isinstance(policy, str) or (callable(policy) and not hasattr(policy, "select_action"))):
+            raise ValueError("workers > 1 needs the policy as a spec string or a picklable factory (env) -> policy")
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        name = policy_name or (policy if isinstance(policy, str) else getattr(policy, "__name__", "policy"))
+        task = task_name or (env if isinstance(env, str) else getattr(env, "__name__", "env"))
+        meta = None
+        bar = _progress(progress, episodes, f"{name} on {task} ({workers} workers)")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init,
+                                 initargs=(env, env_kwargs, policy, policy_kwargs, prep, threads)) as pool:
+            futures = {pool.submit(_worker_episode, i, s, str(video_paths[i]) if video_paths[i] else None): i
+                       for i, s in enumerate(seeds)}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                (results[i], all_lat[i], all_replan[i]), meta = fut.result()
+                _tick(bar, results)
+        _close(bar)
+        w_name, w_task, env_info, policy_info = meta
+        name, task = policy_name or w_name, task_name or w_task
+        policy_info = dict(policy_info, workers=workers)
+
+    result = EvalResult(
+        task=task, policy=name, seed=seed, episodes=[r for r in results if r is not None],
+        latencies_ms=[x for lat in all_lat for x in lat], replan_latencies_ms=[x for r in all_replan for x in r],
+        wall_s=time.perf_counter() - t0, env_info=env_info, policy_info=policy_info,
+    )
+    if out is not None:
+        for e in result.episodes:  # relative to out_dir, so that the folder can be moved
+            if e.video:
+                e.video = Path(e.video).relative_to(out).as_posix()
+        result.write(out)
+    return result
+
+
+def _policy_info(policy: Any, run: _Run) -> dict[str, Any]:
+    cfg = getattr(policy, "config", None)
+    d: dict[str, Any] = {"class": type(policy).__name__, "conventions": conventions_of(policy),
+                         "max_steps": run.max_steps, "camera_map": run.camera_map,
+                         "resize_to": list(run.image_size) if run.image_size else None}
+    for key in ("mode", "num_frames", "frame_stride", "action_horizon", "n_action_steps", "cameras", "image_size"):
+        v = getattr(cfg, key, None)
+        if v is not None:
+            d[key] = list(v) if isinstance(v, tuple) else v
+    info = getattr(policy, "describe", None)
+    if callable(info):
+        d.update(info())
+    return d
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True)
+
+
+def _tick(bar: Any, results: list[EpisodeResult | None]) -> None:
+    if bar is None:
+        return
+    done = [r for r in results if r is not None]
+    k = sum(r.success for r in done)
+    bar.set_postfix_str(f"success {k}/{len(done)}")
+    bar.update(1)
+
+
+def _close(bar: Any) -> None:
+    if bar is not None:
+        bar.close()

@@ -1,0 +1,106 @@
+"""mp4 writing for evaluation videos (PyAV, H.264 / yuv420p, playable everywhere).
+
+:class:`VideoWriter` takes uint8 (H, W, 3) frames one at a time; :func:`write_mp4` writes a
+whole list. Odd frame sizes are padded by one black row/column (yuv420p needs even sizes).
+:func:`tile_cameras` puts several camera views of one observation side by side.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+IMAGE_PREFIX = "observation.images."
+
+
+def _even(frame: np.ndarray) -> np.ndarray:
+    h, w = frame.shape[:2]
+    if h % 2 or w % 2:
+        frame = np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)))
+    return frame
+
+
+class VideoWriter:
+    """Incremental mp4 writer: ``with VideoWriter(path, fps) as w: w.add(frame)``."""
+
+    def __init__(self, path: str | Path, fps: float, codec: str = "libx264", crf: int = 23):
+        import av  # PyAV; imported here so importing contextvla.eval does not load FFmpeg
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fps = fps
+        self._av = av
+        self._container = av.open(str(self.path), mode="w")
+        rate = Fraction(fps).limit_denominator(1000)
+        try:
+            self._stream = self._container.add_stream(codec, rate=rate)
+            if codec == "libx264":
+                self._stream.options = {"crf": str(crf), "preset": "veryfast"}
+        except Exception:  # an FFmpeg build without libx264: fall back to MPEG-4 part 2
+            self._stream = self._container.add_stream("mpeg4", rate=rate)
+        self._stream.pix_fmt = "yuv420p"
+        self._size: tuple[int, int] | None = None
+        self.frames = 0
+
+    def add(self, frame: np.ndarray) -> None:
+        frame = np.asarray(frame)
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"VideoWriter: expected uint8 (H, W, 3) frames, got {frame.dtype} {frame.shape}")
+        frame = _even(np.ascontiguousarray(frame))
+        h, w = frame.shape[:2]
+        if self._size is None:
+            self._size = (h, w)
+            self._stream.height, self._stream.width = h, w
+        elif (h, w) != self._size:
+            raise ValueError(f"VideoWriter: frame size changed from {self._size} to {(h, w)}")
+        vf = self._av.VideoFrame.from_ndarray(frame, format="rgb24")
+        for packet in self._stream.encode(vf):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._container is None:
+            return
+        if self.frames:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        self._container.close()
+        self._container = None
+
+    def __enter__(self) -> "VideoWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> Path:
+    """Write uint8 (H, W, 3) frames to an mp4 file; returns the path."""
+    with VideoWriter(path, fps) as w:
+        for f in frames:
+            w.add(f)
+    return Path(path)
+
+
+def tile_cameras(obs: Mapping[str, np.ndarray], cameras: Sequence[str]) -> np.ndarray:
+    """The given cameras' uint8 (H, W, 3) images of an env observation, side by side.
+
+    Views of different heights are bottom-padded to the tallest one.
+    """
+    views = [np.asarray(obs[IMAGE_PREFIX + c]) for c in cameras]
+    if len(views) == 1:
+        return views[0]
+    h = max(v.shape[0] for v in views)
+    views = [np.pad(v, ((0, h - v.shape[0]), (0, 0), (0, 0))) if v.shape[0] < h else v for v in views]
+    return np.concatenate(views, axis=1)
+
+
+def read_mp4(path: str | Path) -> np.ndarray:
+    """Decode an mp4 back to uint8 (T, H, W, 3) (used by tests and for quick inspection)."""
+    import av
+
+    with av.open(str(path)) as c:
+        return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
