@@ -27,47 +27,38 @@ What one evaluation does (see docs/CONTRACTS.md for the env and policy interface
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import json
-import math
 import os
-import platform
 import random
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 
-from .stats import latency_summary, rate_summary
 from .video import IMAGE_PREFIX, VideoWriter, tile_cameras
 
-STATE_KEY = "observation.state"
-CONVENTION_KEYS = ("image_orientation", "gripper", "action_space", "fps")
+from .checks import (  # noqa: F401  (re-exported: the public names of the harness)
+    CONVENTION_KEYS,
+    STATE_KEY,
+    ConventionMismatchError,
+    EnvContractError,
+    IncompatiblePolicyError,
+    _policy_cameras,
+    check_compatibility,
+    check_conventions,
+    check_env_observation,
+    conventions_of,
+    to_policy_observation,
+)
+from .results import CSV_FIELDS, EpisodeResult, EvalResult, _jsonable, _versions, env_description  # noqa: F401
 
 EnvLike = Any  # a gymnasium.Env following CONTRACTS.md, an env name, or a factory () -> env
 PolicyLike = Any  # an object with reset()/select_action(), a spec string, or a factory (env) -> policy
 
 
-class IncompatiblePolicyError(ValueError):
-    """The policy cannot be run on this env as configured (dimensions, cameras, image size)."""
-
-
-class ConventionMismatchError(IncompatiblePolicyError):
-    """The env and the policy declare different conventions (image orientation, gripper, ...)."""
-
-
-class EnvContractError(TypeError):
-    """The env's observations or info do not follow docs/CONTRACTS.md."""
-
-
-# ----------------------------------------------------------------------------------------------
-# env lookup
-# ----------------------------------------------------------------------------------------------
 def make_env(name: str, **kwargs: Any):
     """An env by name: ``libero_<suite>[:<task_id>]`` -> the LIBERO adapter, else a built-in task."""
     if name.startswith("libero_"):
@@ -124,142 +115,6 @@ def _task_name(env: Any, given: str | None) -> str:
 # ----------------------------------------------------------------------------------------------
 # checks
 # ----------------------------------------------------------------------------------------------
-def conventions_of(obj: Any) -> dict[str, Any]:
-    """Declared conventions of an env or a policy as a plain dict (undeclared keys left out).
-
-    Looks at ``obj.conventions`` (env) and ``obj.config.conventions`` (policy); either may be a dict
-    or a dataclass such as :class:`contextvla.config.ConventionsConfig`.
-    """
-    conv = getattr(obj, "conventions", None)
-    if conv is None:
-        conv = getattr(getattr(obj, "config", None), "conventions", None)
-    if conv is None:
-        return {}
-    if dataclasses.is_dataclass(conv) and not isinstance(conv, type):
-        conv = dataclasses.asdict(conv)
-    if not isinstance(conv, Mapping):
-        return {}
-    return {k: v for k, v in conv.items() if v is not None}
-
-
-def _norm(value: Any) -> Any:
-    if isinstance(value, str):
-        return "".join(value.lower().split())
-    return value
-
-
-def check_conventions(env_conventions: Mapping[str, Any], policy_conventions: Mapping[str, Any]) -> None:
-    """Raise :class:`ConventionMismatchError` where both sides declare a key with different values.
-
-    Compared keys: ``image_orientation``, ``gripper``, ``action_space``, ``fps`` (and any other key
-    both declare). Strings compare case- and whitespace-insensitively, fps to 1e-3.
-    """
-    problems = []
-    for key in sorted(set(env_conventions) & set(policy_conventions)):
-        e, p = env_conventions[key], policy_conventions[key]
-        if e is None or p is None:
-            continue
-        if key == "fps":
-            same = math.isclose(float(e), float(p), abs_tol=1e-3)
-        else:
-            same = _norm(e) == _norm(p)
-        if not same:
-            problems.append(f"{key}: env {e!r} vs policy {p!r}")
-    if problems:
-        raise ConventionMismatchError(
-            "the env and the policy disagree on conventions -- " + "; ".join(problems)
-            + ". Fix the env options (e.g. image transform), retrain/convert the data, or pass "
-              "check=False / --no-check if you know the difference is harmless."
-        )
-
-
-def check_env_observation(obs: Mapping[str, Any], info: Mapping[str, Any], cameras: Sequence[str]) -> None:
-    """Validate one reset observation and info against CONTRACTS.md (clear errors)."""
-    if not isinstance(obs, Mapping):
-        raise EnvContractError(f"env observation must be a dict, got {type(obs).__name__}")
-    for cam in cameras:
-        key = IMAGE_PREFIX + cam
-        if key not in obs:
-            raise EnvContractError(f"env observation has no {key!r} (env.cameras = {tuple(cameras)})")
-        img = np.asarray(obs[key])
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise EnvContractError(f"{key}: expected uint8 (H, W, 3), got {img.dtype} {img.shape}")
-    if STATE_KEY not in obs:
-        raise EnvContractError(f"env observation has no {STATE_KEY!r}")
-    if np.asarray(obs[STATE_KEY]).ndim != 1:
-        raise EnvContractError(f"{STATE_KEY}: expected a 1-D vector, got shape {np.asarray(obs[STATE_KEY]).shape}")
-    if not isinstance(obs.get("task"), str):
-        raise EnvContractError("env observation has no 'task' string")
-    if "success" not in info:
-        raise EnvContractError("env info has no 'success' entry")
-
-
-def _policy_cameras(policy: Any) -> tuple[str, ...] | None:
-    cams = getattr(getattr(policy, "config", None), "cameras", None)
-    return tuple(cams) if cams else None
-
-
-def check_compatibility(env: Any, policy: Any, obs: Mapping[str, Any], camera_map: Mapping[str, str],
-                        resize: bool) -> None:
-    """Dimensions, cameras and image size (raises :class:`IncompatiblePolicyError`)."""
-    cfg = getattr(policy, "config", None)
-    shape = getattr(getattr(env, "action_space", None), "shape", None)
-    env_adim = int(shape[0]) if shape else None
-    p_adim = getattr(cfg, "action_dim", None)
-    if env_adim is not None and p_adim is not None and int(p_adim) != env_adim:
-        raise IncompatiblePolicyError(f"action dimension: env {env_adim} vs policy {p_adim}")
-    s_dim = int(np.asarray(obs[STATE_KEY]).shape[0])
-    p_sdim = getattr(cfg, "state_dim", None)
-    if p_sdim is not None and int(p_sdim) != s_dim:
-        raise IncompatiblePolicyError(f"state dimension: env {s_dim} vs policy {p_sdim}")
-    p_cams = _policy_cameras(policy)
-    if p_cams:
-        env_cams = tuple(getattr(env, "cameras", ()))
-        missing = [c for c in p_cams if camera_map.get(c, c) not in env_cams]
-        if missing:
-            raise IncompatiblePolicyError(
-                f"the policy needs camera(s) {missing} that the env does not have (env cameras {env_cams}); "
-                "map them with camera_map / --camera-map POLICY_CAM=ENV_CAM")
-        size = getattr(cfg, "image_size", None)
-        if size is not None and not resize:
-            for c in p_cams:
-                h, w = np.asarray(obs[IMAGE_PREFIX + camera_map.get(c, c)]).shape[:2]
-                if (h, w) != tuple(size):
-                    raise IncompatiblePolicyError(
-                        f"camera {camera_map.get(c, c)!r}: env images are {h}x{w}, the policy expects "
-                        f"{size[0]}x{size[1]}; create the env with that image size, or pass resize=True / --resize")
-
-
-# ----------------------------------------------------------------------------------------------
-# observation conversion
-# ----------------------------------------------------------------------------------------------
-def to_policy_observation(obs: Mapping[str, Any], cameras: Sequence[str] | None = None,
-                          camera_map: Mapping[str, str] | None = None,
-                          image_size: tuple[int, int] | None = None,
-                          device: torch.device | str | None = None) -> dict[str, Any]:
-    """env obs -> policy obs (CONTRACTS.md): images float (1, C, H, W) in [0, 1], state (1, S), task [str].
-
-    ``cameras``: the policy-side camera names to pass (default: every image in ``obs``);
-    ``camera_map``: policy camera -> env camera; ``image_size``: (H, W) to resize to (bilinear,
-    antialiased) when the env's differs.
-    """
-    camera_map = dict(camera_map or {})
-    if cameras is None:
-        cameras = [k[len(IMAGE_PREFIX):] for k in obs if k.startswith(IMAGE_PREFIX)]
-    out: dict[str, Any] = {}
-    for cam in cameras:
-        arr = np.ascontiguousarray(obs[IMAGE_PREFIX + camera_map.get(cam, cam)])
-        img = torch.from_numpy(arr).permute(2, 0, 1).unsqueeze(0).to(torch.float32).div_(255.0)
-        if image_size is not None and tuple(img.shape[-2:]) != tuple(image_size):
-            img = torch.nn.functional.interpolate(img, size=tuple(image_size), mode="bilinear",
-                                                  align_corners=False, antialias=True).clamp_(0.0, 1.0)
-        out[IMAGE_PREFIX + cam] = img.to(device) if device is not None else img
-    state = torch.from_numpy(np.asarray(obs[STATE_KEY], dtype=np.float32).copy()).unsqueeze(0)
-    out[STATE_KEY] = state.to(device) if device is not None else state
-    out["task"] = [str(obs["task"])]
-    return out
-
-
 def _to_numpy_action(action: Any, dim: int | None) -> np.ndarray:
     if isinstance(action, torch.Tensor):
         action = action.detach().to("cpu", torch.float32).numpy()
@@ -288,144 +143,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
-
-
-# ----------------------------------------------------------------------------------------------
-# results
-# ----------------------------------------------------------------------------------------------
-@dataclass
-class EpisodeResult:
-    episode: int
-    seed: int
-    success: bool
-    partial_success: bool
-    length: int  # control steps the policy took
-    reward: float
-    terminated: bool
-    truncated: bool
-    policy_calls: int
-    latency_median_ms: float
-    wall_s: float
-    video: str | None = None  # path relative to the evaluation's out_dir
-
-
-CSV_FIELDS = [f.name for f in dataclasses.fields(EpisodeResult)]
-
-
-@dataclass
-class EvalResult:
-    task: str
-    policy: str
-    seed: int
-    episodes: list[EpisodeResult]
-    latencies_ms: list[float] = field(default_factory=list, repr=False)
-    replan_latencies_ms: list[float] = field(default_factory=list, repr=False)
-    wall_s: float = 0.0
-    env_info: dict[str, Any] = field(default_factory=dict)
-    policy_info: dict[str, Any] = field(default_factory=dict)
-    out_dir: str | None = None
-
-    @property
-    def successes(self) -> list[bool]:
-        return [e.success for e in self.episodes]
-
-    @property
-    def partial_successes(self) -> list[bool]:
-        return [e.partial_success for e in self.episodes]
-
-    @property
-    def success_rate(self) -> float:
-        return rate_summary(self.successes)["rate"]  # type: ignore[return-value]
-
-    def summary(self) -> dict[str, Any]:
-        lengths = [e.length for e in self.episodes]
-        return {
-            "task": self.task,
-            "policy": self.policy,
-            "episodes": len(self.episodes),
-            "seeds": [e.seed for e in self.episodes],
-            "success": rate_summary(self.successes),
-            "partial_success": rate_summary(self.partial_successes),
-            "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
-            "latency_ms": latency_summary(self.latencies_ms),
-            "replan_latency_ms": latency_summary(self.replan_latencies_ms) if self.replan_latencies_ms else None,
-            "wall_s": self.wall_s,
-        }
-
-    def to_dict(self) -> dict[str, Any]:
-        d = self.summary()
-        d["env"] = self.env_info
-        d["policy_info"] = self.policy_info
-        d["versions"] = _versions()
-        d["per_episode"] = [dataclasses.asdict(e) for e in self.episodes]
-        return d
-
-    def write(self, out_dir: str | Path) -> Path:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps(_jsonable(self.to_dict()), indent=2) + "\n")
-        with open(out / "episodes.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-            w.writeheader()
-            for e in self.episodes:
-                w.writerow(dataclasses.asdict(e))
-        self.out_dir = str(out)
-        return out
-
-    def line(self) -> str:
-        s = self.summary()
-        su, pa, lat = s["success"], s["partial_success"], s["latency_ms"]
-        return (f"{self.policy} on {self.task}: success {su['k']}/{su['n']} = {100 * su['rate']:.0f}% "
-                f"[{100 * su['ci95'][0]:.0f}, {100 * su['ci95'][1]:.0f}], partial {pa['k']}/{pa['n']} "
-                f"[{100 * pa['ci95'][0]:.0f}, {100 * pa['ci95'][1]:.0f}], mean length {s['mean_length']:.1f}, "
-                f"latency median {lat['median_ms']:.2f} ms / p90 {lat['p90_ms']:.2f} ms")
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.generic,)):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, (str, int, float, bool)) or x is None:
-        return x
-    return str(x)
-
-
-def _versions() -> dict[str, str]:
-    v = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
-    try:
-        import contextvla
-
-        v["contextvla"] = contextvla.__version__
-    except Exception:  # pragma: no cover
-        pass
-    for mod in ("mujoco", "gymnasium", "robosuite"):
-        m = __import__("sys").modules.get(mod)
-        if m is not None and hasattr(m, "__version__"):
-            v[mod] = str(m.__version__)
-    v["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "")
-    return v
-
-
-def env_description(env: Any) -> dict[str, Any]:
-    space = getattr(env, "action_space", None)
-    d: dict[str, Any] = {
-        "cameras": list(getattr(env, "cameras", ())),
-        "fps": getattr(env, "fps", None),
-        "max_episode_steps": getattr(env, "max_episode_steps", None),
-        "task_description": getattr(env, "task_description", None),
-        "conventions": conventions_of(env),
-    }
-    if space is not None and getattr(space, "shape", None):
-        d["action_dim"] = int(space.shape[0])
-    extra = getattr(env, "describe", None)
-    if callable(extra):
-        d.update(extra())
-    return d
 
 
 # ----------------------------------------------------------------------------------------------
