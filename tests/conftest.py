@@ -7,7 +7,8 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import pytest
 import torch
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
+# tiny test models run fastest (and steadiest on a shared 2-core machine) on one thread
+torch.set_num_threads(1)
 
 
 @pytest.fixture

@@ -105,7 +105,8 @@ class PaliGemmaBackbone(nn.Module):
     def embed_images(self, pixels: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) in [0, 1] -> (N, P, D)."""
         dtype = self.vlm.model.vision_tower.embeddings.patch_embedding.weight.dtype
-        return self.vlm.model.get_image_features((pixels * 2.0 - 1.0).to(dtype)).pooler_output
+        tokens = self.vlm.model.get_image_features((pixels * 2.0 - 1.0).to(dtype)).pooler_output
+        return tokens.to(self.layers[0].self_attn.q_proj.weight.dtype)  # vision may stay fp32 under bf16
 
     def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
         return self.language_model.embed_tokens(ids)
