@@ -1,0 +1,609 @@
+"""An openpi-compatible websocket policy server with per-connection multi-frame history.
+
+Protocol (what ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` speaks, unchanged):
+
+1. The client opens ``ws://HOST:PORT`` (optionally with ``Authorization: Api-Key <key>``). With
+   an API key configured, a missing or wrong key is refused during the handshake with HTTP 401
+   (the client's constructor raises ``websockets.exceptions.InvalidStatus``).
+2. The server sends one binary msgpack-numpy frame: the metadata dict (cameras, image size,
+   num_frames, frame_stride, state/action dims, horizon, n_action_steps, conventions, the key
+   mapping, the history mode, limits; see ``PolicyServer.metadata``).
+3. Each client message is one binary msgpack-numpy frame holding an observation dict; the
+   reply is one binary frame ``{"actions": float32 (H, action_dim) un-normalized,
+   "server_timing": {...}, "frames_seen": int}`` (plus ``"warning": str`` when something looks
+   wrong, e.g. skipped frames). ``server_timing``: ``queue_ms`` (waiting for a worker thread),
+   ``infer_ms`` (the policy), ``total_ms`` (receipt to reply), ``prev_total_ms`` (the previous
+   message's receipt-to-sent time, as openpi), and with the streaming cache ``critical_ms``,
+   ``waited_ms``, ``prepare_ms``, ``cache_hit`` (see ``contextvla.inference.StreamingPolicy``).
+4. ``GET /healthz`` answers ``200 OK`` (no API key needed); ``GET /metadata`` answers
+   the metadata as JSON (API key needed when one is configured).
+
+msgpack-numpy: an array is the map ``{b"__ndarray__": True, b"data": raw bytes, b"dtype":
+numpy dtype str, b"shape": list}``, a numpy scalar ``{b"__npgeneric__": True, b"data", b"dtype"}``
+(openpi's encoding). The server refuses object/void dtypes (their bytes would be pointers).
+
+Errors. A message that cannot be used (not msgpack, not a dict, missing camera / state /
+prompt, wrong image shape or dtype, NaN state, ...) gets an error reply naming the key and the
+expected vs actual shape, and **the connection stays open**: the episode history is left as it
+was, the client may fix the message and send again. By default (``error_format="text"``) the
+reply is a websocket *text* frame ``"invalid observation: <problem>"``, which openpi-client
+turns into ``RuntimeError("Error in inference server:\\n...")`` raised from ``infer`` (the
+openpi server sends its traceback the same way, but then closes the connection; we do not).
+With ``error_format="dict"`` the reply is a binary frame ``{"error": str, "error_type": str,
+"server_timing": {...}}`` that ``infer`` returns as is. An unexpected exception inside the
+policy is reported the same way (``"internal error: ..."``) after resetting that connection's
+episode (its cache may be inconsistent); other connections are not affected. A message larger
+than ``max_message_bytes`` closes that connection with websocket code 1009 (message too big),
+the only error that does: the client sees ``ConnectionClosedError`` from ``infer``.
+
+History (``history=``):
+
+- ``"server"`` (default): each message carries ONE frame per camera (the current control step);
+  each connection owns a session (frame history + streaming KV cache, sharing the policy
+  weights) so one connection = one robot/episode. A new connection starts a new episode, and so
+  does ``"reset": True`` in a message (applied before that message's frame is used; a message
+  holding only ``{"reset": True}`` just resets). **Send every control step's frame**: the
+  window is "the last num_frames frames, frame_stride messages apart". A client that needs
+  actions only every n_action_steps can send the other frames with ``"infer": False`` (the
+  server records them and replies ``{"actions": None, ...}`` without running the policy).
+  Pitfall 12: openpi's ``ActionChunkBroker`` calls ``infer`` only when its chunk runs out, so
+  the server would see every H-th frame and the history would be H times too sparse. Do not
+  wrap this server's client in it; or use client-side history. Optionally send
+  ``"frame_index"`` (the control step): the server then warns in the reply when frames were
+  skipped or when it restarted at 0 without a reset.
+- ``"client"``: the client sends its own window: images with a leading T axis (T = num_frames,
+  oldest first, ``frame_stride`` steps apart) and optional ``<image key>_is_pad`` bool (T,); the
+  server keeps no frames (this works behind ``ActionChunkBroker`` too). No cross-step cache.
+
+Noise. Each session owns a CPU ``torch.Generator``; at every episode start (connection or reset)
+it is seeded with ``seed`` (``None``: a fresh random seed). The k-th chunk of an episode uses the
+k-th draw of ``torch.randn((1, action_horizon, max_action_dim), generator=g)``, so with a fixed
+seed an episode is reproducible (``Session.sample_noise``).
+
+Inference runs in a thread pool (``workers`` threads) so the event loop keeps serving other
+connections, handshakes and ``/healthz`` while a slow client's chunk is computed. Binds
+127.0.0.1 unless told otherwise. ``stop()`` / SIGINT / SIGTERM: stop accepting, close open
+connections with code 1001 (going away), let running inferences finish, then return.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import http
+import ipaddress
+import json
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import msgpack
+import numpy as np
+import torch
+
+from ..history import FrameHistory
+from .mapping import IMAGE_KEY, ObservationError, ObservationMapping, convert_observation, flatten
+
+logger = logging.getLogger("contextvla.serve")
+
+DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
+
+
+# ----------------------------------------------------------------------------------------------
+# msgpack-numpy (openpi's wire format)
+# ----------------------------------------------------------------------------------------------
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, torch.Tensor):
+        obj = obj.detach().cpu().numpy()
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "OVc":
+            raise TypeError(f"cannot send dtype {obj.dtype}")
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot serialize {type(obj).__name__}")
+
+
+def _unpack_hook(obj: dict) -> Any:
+    if b"__ndarray__" in obj:
+        try:
+            dtype = np.dtype(obj[b"dtype"])
+            shape = tuple(int(s) for s in obj[b"shape"])
+            data = obj[b"data"]
+        except (KeyError, TypeError, ValueError) as e:
+            raise ObservationError(f"malformed msgpack-numpy array ({e})") from None
+        if dtype.kind in "OV" or dtype.hasobject:
+            raise ObservationError(f"array dtype {dtype} is not accepted")
+        if any(s < 0 for s in shape) or not isinstance(data, (bytes, bytearray)):
+            raise ObservationError(f"malformed msgpack-numpy array (shape {shape})")
+        need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if need != len(data):
+            raise ObservationError(f"msgpack-numpy array: shape {shape} x {dtype} needs {need} bytes, got {len(data)}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if b"__npgeneric__" in obj:
+        try:
+            dtype = np.dtype(obj[b"dtype"])
+            if dtype.kind in "OV":
+                raise ValueError(f"dtype {dtype}")
+            return dtype.type(obj[b"data"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ObservationError(f"malformed msgpack-numpy scalar ({e})") from None
+    return obj
+
+
+def packb(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
+
+
+def unpackb(data: bytes) -> Any:
+    return msgpack.unpackb(data, object_hook=_unpack_hook, raw=False, strict_map_key=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# one connection = one episode
+# ----------------------------------------------------------------------------------------------
+def _streaming_class():
+    try:
+        from ..inference import StreamingPolicy
+    except ImportError:
+        return None
+    return StreamingPolicy
+
+
+class Session:
+    """Per-connection state: frame history (or the streaming cache), noise generator, counters.
+
+    ``step(batch)`` takes a converted batch of one (see ``mapping.convert_observation``) and
+    returns the un-normalized chunk (H, action_dim) as float32 numpy. Sessions share the
+    policy's weights and never touch the policy's own history / action queue.
+    """
+
+    def __init__(self, policy, *, history: str = "server", seed: int | None = None, use_cache: bool = True,
+                 background: bool | None = None):
+        if history not in ("server", "client"):
+            raise ValueError(f"history must be 'server' or 'client', got {history!r}")
+        self.policy = policy
+        self.config = policy.config
+        self.history = history
+        self.seed = seed
+        self.generator = torch.Generator()
+        self.stream = None
+        self.frames: FrameHistory | None = None
+        if history == "server":
+            cls = _streaming_class() if use_cache else None
+            if cls is not None:
+                if background is None:  # off-path preparation pays on a GPU; on a CPU it competes for the cores
+                    background = policy.device.type == "cuda"
+                try:
+                    self.stream = cls(policy, background=background)
+                except (ValueError, NotImplementedError) as e:  # a mode the cache does not support
+                    logger.info("streaming cache unavailable (%s); using uncached inference", e)
+            if self.stream is None:
+                self.frames = FrameHistory(self.config.num_frames, self.config.frame_stride)
+        self.frames_seen = 0
+        self.chunks = 0
+        self.last_frame_index: int | None = None
+        self._last_chunk_frame: int | None = None
+        self.timings: dict[str, Any] = {}
+        self.reset()
+
+    def close(self) -> None:
+        """Release the streaming cache's worker (the connection is gone)."""
+        if self.stream is not None and hasattr(self.stream, "close"):
+            self.stream.close()
+
+    @property
+    def cached(self) -> bool:
+        return self.stream is not None
+
+    def reset(self) -> None:
+        if self.seed is None:
+            self.generator.seed()
+        else:
+            self.generator.manual_seed(int(self.seed))
+        if self.stream is not None:
+            self.stream.reset()
+        if self.frames is not None:
+            self.frames.reset()
+        self.frames_seen = 0
+        self.chunks = 0
+        self.last_frame_index = None
+        self._last_chunk_frame = None
+        self.timings = {}
+        self.warned = False
+
+    def sample_noise(self) -> torch.Tensor:
+        cfg = self.config
+        return torch.randn((1, cfg.action_horizon, cfg.max_action_dim), generator=self.generator)
+
+    def check_frame_index(self, frame_index: Any) -> str | None:
+        if frame_index is None:
+            return None
+        try:
+            fi = int(frame_index)
+        except (TypeError, ValueError):
+            raise ObservationError(f"frame_index: expected an int, got {frame_index!r}") from None
+        last, self.last_frame_index = self.last_frame_index, fi
+        if last is None or self.history != "server":
+            return None
+        if fi == 0:
+            return ("frame_index restarted at 0 without 'reset': True; the history still holds the previous "
+                    "episode's frames")
+        if fi != last + 1:
+            return (f"frame_index jumped from {last} to {fi}: the server-side history assumes one message per "
+                    "control step (with openpi's ActionChunkBroker the server sees only every H-th frame); send "
+                    "every frame (infer=False when no actions are needed) or use client-side history")
+        return None
+
+    def step(self, batch: Mapping[str, Any], *, infer: bool = True) -> np.ndarray | None:
+        device = self.policy.device
+        with torch.no_grad():
+            if self.history == "client":
+                self.frames_seen += 1
+                if not infer:
+                    return None
+                noise = self.sample_noise().to(device)
+                chunk = self.policy.predict_action_chunk(batch, noise=noise)
+            elif self.stream is not None:
+                self.frames_seen += 1
+                if not infer:
+                    self.stream.push_observation(batch)
+                    return None
+                # the cache prepares the past for the call it expects next: guess the client's cadence
+                # (frames between two chunk requests) from the last two requests; a wrong guess is only slower
+                if self._last_chunk_frame is not None:
+                    self.stream.next_call_in = max(1, self.frames_seen - self._last_chunk_frame)
+                self._last_chunk_frame = self.frames_seen
+                noise = self.sample_noise().to(device)
+                chunk = self.stream.predict_chunk(batch, noise=noise)
+                t = getattr(self.stream, "timings", {}) or {}
+                self.timings = {k: float(t[k]) for k in ("critical_ms", "waited_ms", "prepare_ms") if k in t}
+                if t.get("cache_hit") is not None:
+                    self.timings["cache_hit"] = bool(t["cache_hit"])
+            else:
+                frames = {IMAGE_KEY.format(c): batch[IMAGE_KEY.format(c)] for c in self.config.cameras}
+                self.frames.push(frames)
+                self.frames_seen += 1
+                if not infer:
+                    return None
+                items, pads = self.frames.window()
+                full = {k: v for k, v in batch.items() if not k.startswith("observation.images.")}
+                for key in frames:
+                    full[key] = torch.stack([it[key] for it in items], dim=1)
+                    full[key + "_is_pad"] = torch.tensor(pads, dtype=torch.bool)[None]
+                noise = self.sample_noise().to(device)
+                chunk = self.policy.predict_action_chunk(full, noise=noise)
+        self.chunks += 1
+        return chunk[0].detach().to("cpu", torch.float32).numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+# the server
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class _Conn:
+    session: Session
+    prev_total_ms: float | None = None
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class PolicyServer:
+    """Serve a ``ContextVLAPolicy`` over websockets with the openpi protocol (see the module doc).
+
+    >>> server = PolicyServer(policy, port=0, seed=0).start()   # background thread
+    >>> server.port, server.url
+    >>> server.stop()
+
+    or ``server.serve_forever()`` (blocking; SIGINT / SIGTERM stop it), or ``async with`` /
+    ``await server.serve(stop_event)`` inside an event loop.
+    """
+
+    def __init__(self, policy, *, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None,
+                 max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES, mapping: ObservationMapping | None = None,
+                 history: str = "server", seed: int | None = None, use_cache: bool = True, workers: int = 4,
+                 error_format: str = "text", max_connections: int | None = 64, background: bool | None = None,
+                 default_prompt: str | None = None, extra_metadata: Mapping[str, Any] | None = None):
+        if history not in ("server", "client"):
+            raise ValueError(f"history must be 'server' or 'client', got {history!r}")
+        if error_format not in ("text", "dict"):
+            raise ValueError(f"error_format must be 'text' or 'dict', got {error_format!r}")
+        if workers < 1:
+            raise ValueError(f"workers={workers} must be >= 1")
+        self.policy = policy.eval()
+        self.config = policy.config
+        self.host, self._port = host, port
+        self.api_key = api_key or None
+        self.max_message_bytes = max_message_bytes
+        self.mapping = mapping or ObservationMapping.default(self.config.cameras, default_prompt=default_prompt)
+        if tuple(self.mapping.cameras) != tuple(self.config.cameras):
+            raise ValueError(f"mapping cameras {list(self.mapping.cameras)} != policy cameras {list(self.config.cameras)}")
+        self.history = history
+        self.seed = seed
+        self.use_cache = use_cache
+        self.background = background
+        self.workers = workers
+        self.error_format = error_format
+        self.max_connections = max_connections
+        self.extra_metadata = dict(extra_metadata or {})
+        self._streaming = history == "server" and use_cache and _streaming_class() is not None
+        self._connections: set[Any] = set()
+        self._executor: ThreadPoolExecutor | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        if not _is_loopback(host) and not self.api_key:
+            logger.warning("serving on %s without an API key: anyone who can reach this address can drive the robot",
+                           host)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def port(self) -> int:
+        return self._port
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self._port}"
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """Sent to every client on connect (msgpack), and by ``GET /metadata`` (JSON)."""
+        from .. import __version__
+
+        cfg = self.config
+        conventions = {k: v for k, v in vars(cfg.conventions).items()}
+        md = {
+            "server": "contextvla", "version": __version__, "protocol": "openpi-websocket msgpack-numpy",
+            "policy": "contextvla", "preset": cfg.preset, "mode": cfg.mode, "action_head": cfg.action_head,
+            "cameras": list(cfg.cameras), "image_size": list(cfg.image_size),
+            "image_format": "uint8 (H, W, 3) or (3, H, W) at image_size, upright",
+            "num_frames": cfg.num_frames, "frame_stride": cfg.frame_stride, "compress_layer": cfg.compress_layer,
+            "state_dim": cfg.state_dim, "action_dim": cfg.action_dim, "action_horizon": cfg.action_horizon,
+            "n_action_steps": cfg.n_action_steps, "conventions": conventions,
+            "history": self.history, "streaming_cache": self._streaming, "seed": self.seed,
+            "mapping": self.mapping.to_dict(), "control_keys": ["reset", "infer", "frame_index"],
+            "max_message_bytes": self.max_message_bytes, "error_format": self.error_format,
+        }
+        md.update(self.extra_metadata)
+        return md
+
+    def warmup(self) -> float:
+        """Run one throwaway episode step on a blank observation; returns its milliseconds.
+
+        Catches a policy that cannot run (e.g. missing normalization statistics) before any client
+        connects, and pays one-time costs (CUDA context, kernel selection) up front.
+        """
+        cfg = self.config
+        h, w = cfg.image_size
+        lead = (1, cfg.num_frames) if self.history == "client" else (1,)
+        batch: dict[str, Any] = {IMAGE_KEY.format(c): torch.zeros(*lead, 3, h, w) for c in cfg.cameras}
+        batch["observation.state"] = torch.zeros(1, cfg.state_dim)
+        batch["task"] = [self.mapping.default_prompt or "warm up"]
+        session = Session(self.policy, history=self.history, seed=0, use_cache=self.use_cache,
+                          background=self.background)
+        t = time.perf_counter()
+        try:
+            session.step(batch)
+        finally:
+            session.close()
+        return (time.perf_counter() - t) * 1e3
+
+    # ------------------------------------------------------------------------------------------
+    # handshake: /healthz, /metadata, API key, connection cap
+    # ------------------------------------------------------------------------------------------
+    def _authorized(self, request) -> bool:
+        if not self.api_key:
+            return True
+        header = request.headers.get("Authorization", "")
+        scheme, _, key = header.partition(" ")
+        return scheme.lower() == "api-key" and hmac.compare_digest(key.strip().encode(), self.api_key.encode())
+
+    def _process_request(self, connection, request):
+        path = request.path.split("?", 1)[0]
+        if path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if not self._authorized(request):
+            logger.warning("refused %s: missing or wrong API key", getattr(connection, "remote_address", "?"))
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key "
+                                      "(send the header 'Authorization: Api-Key <key>')\n")
+        if path == "/metadata":
+            resp = connection.respond(http.HTTPStatus.OK, json.dumps(self.metadata, default=str) + "\n")
+            del resp.headers["Content-Type"]  # respond() set text/plain; Headers is multi-valued
+            resp.headers["Content-Type"] = "application/json"
+            return resp
+        if self.max_connections is not None and len(self._connections) >= self.max_connections:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"too many connections (max {self.max_connections})\n")
+        return None
+
+    # ------------------------------------------------------------------------------------------
+    # messages
+    # ------------------------------------------------------------------------------------------
+    def _error_reply(self, message: str, kind: str, timing: dict[str, float]) -> bytes | str:
+        if self.error_format == "text":
+            return message
+        return packb({"error": message, "error_type": kind, "server_timing": timing})
+
+    def _handle(self, conn: _Conn, message: bytes | str, t_recv: float) -> bytes | str:
+        """Runs in the thread pool: decode, map, infer, encode."""
+        t_start = time.perf_counter()
+        timing = {"queue_ms": (t_start - t_recv) * 1e3}
+        if conn.prev_total_ms is not None:
+            timing["prev_total_ms"] = conn.prev_total_ms
+        session = conn.session
+        try:
+            if isinstance(message, str):
+                raise ObservationError("expected a binary msgpack-numpy frame, got a text frame")
+            try:
+                obs = unpackb(message)
+            except ObservationError:
+                raise
+            except Exception as e:
+                raise ObservationError(f"message is not valid msgpack ({type(e).__name__}: {e})") from None
+            if not isinstance(obs, dict):
+                raise ObservationError(f"expected a dict (observation), got {type(obs).__name__}")
+            obs = flatten(obs)
+            reset = bool(obs.get("reset", False))
+            infer = bool(obs.get("infer", True))
+            data_keys = [k for k in obs if k not in ("reset", "infer", "frame_index")]
+            if reset and not data_keys:  # a bare reset
+                session.reset()
+                timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+                return packb({"actions": None, "reset": True, "frames_seen": 0, "server_timing": timing})
+            frame_index = obs.get("frame_index")
+            if frame_index is not None and not isinstance(frame_index, (int, np.integer)):
+                raise ObservationError(f"frame_index: expected an int, got {frame_index!r}")
+            frames = self.config.num_frames if self.history == "client" else None
+            batch = convert_observation(obs, self.mapping, image_size=self.config.image_size,
+                                        state_dim=self.config.state_dim, frames=frames)
+            if reset:
+                session.reset()
+            warning = session.check_frame_index(frame_index)
+            t_infer = time.perf_counter()
+            try:
+                actions = session.step(batch, infer=infer)
+            except Exception as e:
+                logger.exception("inference failed; resetting this connection's episode")
+                session.reset()
+                msg = f"internal error: {type(e).__name__}: {e} (this connection's episode was reset)"
+                timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+                return self._error_reply(msg, type(e).__name__, timing)
+            timing["infer_ms"] = (time.perf_counter() - t_infer) * 1e3
+            if actions is not None:
+                timing.update(session.timings)
+            reply: dict[str, Any] = {"actions": actions, "frames_seen": session.frames_seen}
+            if reset:
+                reply["reset"] = True
+            if warning:
+                if not session.warned:  # once per episode in the log; every time in the reply
+                    logger.warning("%s", warning)
+                    session.warned = True
+                reply["warning"] = warning
+            timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+            reply["server_timing"] = timing
+            return packb(reply)
+        except ObservationError as e:
+            timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+            return self._error_reply(f"invalid observation: {e}", "ObservationError", timing)
+
+    async def _handler(self, ws) -> None:
+        peer = getattr(ws, "remote_address", None)
+        self._connections.add(ws)
+        conn = None
+        try:
+            conn = _Conn(Session(self.policy, history=self.history, seed=self.seed, use_cache=self.use_cache,
+                                 background=self.background))
+            logger.info("connection from %s (%d open)", peer, len(self._connections))
+            await ws.send(packb(self.metadata))
+            loop = asyncio.get_running_loop()
+            async for message in ws:
+                t_recv = time.perf_counter()
+                reply = await loop.run_in_executor(self._executor, self._handle, conn, message, t_recv)
+                await ws.send(reply)
+                conn.prev_total_ms = (time.perf_counter() - t_recv) * 1e3
+        except Exception as e:  # ConnectionClosed (incl. 1009 message too big) and anything unexpected
+            from websockets.exceptions import ConnectionClosed
+
+            if isinstance(e, ConnectionClosed):
+                logger.info("connection from %s closed: %s", peer, e)
+            else:
+                logger.exception("connection from %s failed", peer)
+                raise
+        finally:
+            self._connections.discard(ws)
+            if conn is not None:
+                conn.session.close()
+
+    # ------------------------------------------------------------------------------------------
+    # running
+    # ------------------------------------------------------------------------------------------
+    async def serve(self, stop: asyncio.Event | None = None) -> None:
+        """Serve until ``stop`` is set (or forever), then shut down gracefully."""
+        try:
+            from websockets.asyncio.server import serve
+        except ImportError as e:
+            raise ImportError("contextvla serve needs websockets>=13 (pip install 'contextvla[serve]')") from e
+
+        self._loop = asyncio.get_running_loop()
+        self._stop = stop or asyncio.Event()
+        self._executor = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="contextvla-infer")
+        try:
+            async with serve(self._handler, self.host, self._port, process_request=self._process_request,
+                             max_size=self.max_message_bytes, compression=None) as server:
+                self._port = server.sockets[0].getsockname()[1]
+                logger.info("serving %s on %s (history=%s, streaming cache=%s, api key=%s)", self.config.preset,
+                            self.url, self.history, self._streaming, "on" if self.api_key else "off")
+                self._ready.set()
+                await self._stop.wait()
+                logger.info("shutting down: closing %d connection(s)", len(self._connections))
+                server.close()
+                await server.wait_closed()
+        finally:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def serve_forever(self) -> None:
+        """Blocking; SIGINT / SIGTERM shut the server down gracefully."""
+        import signal
+
+        async def main() -> None:
+            stop = asyncio.Event()
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    loop.add_signal_handler(sig, stop.set)
+                except (NotImplementedError, RuntimeError, ValueError):  # not the main thread / platform
+                    pass
+            await self.serve(stop)
+
+        asyncio.run(main())
+
+    def start(self, timeout: float = 30.0) -> "PolicyServer":
+        """Serve from a background thread; returns once the socket is bound (``port`` is then known)."""
+        if self._thread is not None:
+            raise RuntimeError("server already started")
+        self._ready.clear()
+
+        def target() -> None:
+            try:
+                asyncio.run(self.serve())
+            except BaseException as e:  # surfaced by start()
+                self._error = e
+                self._ready.set()
+
+        self._thread = threading.Thread(target=target, name="contextvla-serve", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout):
+            raise TimeoutError(f"server did not start within {timeout} s")
+        if self._error is not None:
+            raise RuntimeError(f"server failed to start: {self._error}") from self._error
+        return self
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop a server started with ``start()`` (or from another thread): graceful shutdown."""
+        if self._loop is not None and self._stop is not None and not self._loop.is_closed():
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:  # loop already closed
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self) -> "PolicyServer":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
