@@ -1,0 +1,418 @@
+"""``TrainConfig``: everything a training run needs, as plain data that round-trips through YAML/JSON.
+
+Resolution order (later wins): the dataclass defaults, the named train preset
+(:mod:`.presets`), the config file, then dotted command-line overrides such as
+``optimizer.lr=1e-4`` or ``policy.num_frames=4``. ``policy`` holds overrides of the policy
+preset ``policy_preset`` (a :class:`contextvla.config.ContextVLAConfig` preset); it is validated
+by building the policy config (:meth:`TrainConfig.policy_config`).
+
+Batch size semantics: ``batch_size`` is the *global* effective batch of one optimizer step. It is
+split across ``world_size`` processes and ``grad_accum_steps`` micro-batches:
+``per_device_batch = batch_size / (world_size * grad_accum_steps)`` (it must divide evenly), so
+adding processes never duplicates samples or changes the optimization.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+PRECISIONS = ("auto", "fp32", "bf16")
+SCHEDULERS = ("cosine", "linear", "constant")
+OPTIMIZERS = ("adamw",)
+STRATEGIES = ("ddp", "fsdp")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class ConfigError(ValueError):
+    """A train config that cannot be used (unknown key, bad value, bad override)."""
+
+
+@dataclass
+class DataConfig:
+    path: str | None = None  # local LeRobot v3.0 dataset directory or hub repo id (owner/name)
+    revision: str | None = None  # hub revision (default: the v3.0 tag, else main)
+    episodes: list[int] | None = None  # train on these episodes only (None = all)
+    resize_images: bool = False  # resize frames to the policy's image_size while decoding
+    stats_path: str | None = None  # normalization stats to use instead of meta/stats.json (LeRobot or openpi layout)
+    compute_stats: bool = False  # recompute stats (one streaming pass) when meta/stats.json lacks what is needed
+    num_workers: int = 2
+    shuffle: bool = True
+    pin_memory: bool | None = None  # None = on CUDA only
+    prefetch_factor: int = 2
+
+
+@dataclass
+class OptimizerConfig:
+    name: str = "adamw"
+    lr: float = 2.5e-5  # peak learning rate
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    decay_norms_and_biases: bool = True  # openpi decays every parameter; False exempts 1-D params
+
+
+@dataclass
+class SchedulerConfig:
+    name: str = "cosine"  # cosine | linear | constant (all after linear warmup)
+    warmup_steps: int = 1000
+    decay_steps: int | None = None  # steps over which the lr decays (None = the run's `steps`)
+    min_lr_ratio: float = 0.1  # final lr / peak lr (openpi: 2.5e-6 / 2.5e-5)
+
+
+@dataclass
+class FreezeConfig:
+    vision_tower: bool = False  # the SigLIP image encoder
+    projector: bool = False  # the image-to-text projector
+    language_model: bool = False  # the VLM's Gemma decoder (and its embeddings)
+    backbone: bool = False  # the whole VLM (all three above)
+    patterns: list[str] = field(default_factory=list)  # extra regexes (re.search) over parameter names
+
+
+@dataclass
+class EMAConfig:
+    enabled: bool = False
+    decay: float = 0.999
+    warmup: bool = True  # effective decay min(decay, (1 + n) / (10 + n)) over the first updates
+    update_every: int = 1  # optimizer steps between two EMA updates
+
+
+@dataclass
+class CheckpointConfig:
+    every: int = 1000  # optimizer steps between checkpoints (0 = only at the end / on stop)
+    keep_last: int = 3  # complete checkpoints kept (older ones are deleted); 0 = keep all
+    save_final: bool = True  # write <run>/final (the policy, EMA weights if enabled)
+
+
+@dataclass
+class LoggingConfig:
+    every: int = 10  # optimizer steps between two log records (TensorBoard / wandb / metrics.jsonl)
+    progress_bar: bool = True
+    tensorboard: bool = True
+    wandb: bool = False  # needs `pip install wandb`; imported only when enabled
+    wandb_project: str = "contextvla"
+    wandb_entity: str | None = None
+    loss_curve: bool = True  # <run>/loss_curve.png at the end
+    rank_logs: bool = False  # debug: <run>/rank_logs/rank<r>.jsonl with the sample indices each rank saw
+
+
+@dataclass
+class DistributedConfig:
+    strategy: str = "ddp"  # ddp | fsdp (FSDP through accelerate; for the pi0-size model)
+    find_unused_parameters: bool = True  # the flow head never reads the last backbone block's output
+    fsdp_version: int = 1
+    fsdp_sharding: str = "FULL_SHARD"  # FULL_SHARD | SHARD_GRAD_OP | HYBRID_SHARD | NO_SHARD
+    # Modules that become FSDP units. context.py runs the Gemma blocks through their submodules
+    # (not layer.forward), so the units must be modules whose forward is called: the SigLIP
+    # layers and the Linear leaves; everything else belongs to the root unit.
+    # Names absent from the model are skipped (the default covers the PaliGemma and Qwen2.5-VL backbones).
+    fsdp_wrap: list[str] = field(default_factory=lambda: ["SiglipEncoderLayer", "Qwen2_5_VLVisionBlock", "Linear"])
+    fsdp_cpu_offload: bool = False
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "custom"  # the train preset this config started from (see presets.py)
+    name: str | None = None  # run name (default: the config file's stem or the preset)
+    policy_preset: str = "tiny"  # a contextvla.config preset: tiny | small | cpu-small | pi0
+    policy: dict[str, Any] = field(default_factory=dict)  # overrides of the policy preset's fields
+    init_from: str | None = None  # start from these weights: a contextvla checkpoint / pretrained dir
+    dataset: DataConfig = field(default_factory=DataConfig)
+    output_dir: str | None = None  # the run directory (default: runs/<name>)
+    overwrite: bool = False  # allow starting a fresh run in a directory that already has checkpoints
+    steps: int = 1000  # optimizer steps
+    batch_size: int = 32  # global effective batch per optimizer step (all processes, all micro-batches)
+    grad_accum_steps: int = 1
+    grad_clip_norm: float | None = 1.0  # None = no clipping (the norm is still logged)
+    precision: str = "auto"  # auto (bf16 autocast on CUDA when supported, else fp32) | fp32 | bf16
+    gradient_checkpointing: bool = False
+    device: str = "auto"  # auto | cpu | cuda
+    seed: int = 0
+    num_threads: int | None = None  # torch CPU threads per process (None = torch's default)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
+    freeze: FreezeConfig = field(default_factory=FreezeConfig)
+    ema: EMAConfig = field(default_factory=EMAConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    # ------------------------------------------------------------------------------------------
+    def validate(self) -> None:
+        def bad(msg: str) -> None:
+            raise ConfigError(f"TrainConfig: {msg}")
+
+        if self.steps < 1:
+            bad(f"steps={self.steps} must be >= 1")
+        if self.batch_size < 1 or self.grad_accum_steps < 1:
+            bad(f"batch_size={self.batch_size} and grad_accum_steps={self.grad_accum_steps} must be >= 1")
+        if self.batch_size % self.grad_accum_steps:
+            bad(f"batch_size={self.batch_size} is not a multiple of grad_accum_steps={self.grad_accum_steps}")
+        if self.precision not in PRECISIONS:
+            bad(f"precision={self.precision!r} is not one of {PRECISIONS}")
+        if self.device not in DEVICES:
+            bad(f"device={self.device!r} is not one of {DEVICES}")
+        if self.optimizer.name not in OPTIMIZERS:
+            bad(f"optimizer.name={self.optimizer.name!r} is not one of {OPTIMIZERS}")
+        if self.scheduler.name not in SCHEDULERS:
+            bad(f"scheduler.name={self.scheduler.name!r} is not one of {SCHEDULERS}")
+        if self.scheduler.warmup_steps < 0:
+            bad(f"scheduler.warmup_steps={self.scheduler.warmup_steps} must be >= 0")
+        if not 0.0 <= self.scheduler.min_lr_ratio <= 1.0:
+            bad(f"scheduler.min_lr_ratio={self.scheduler.min_lr_ratio} must be in [0, 1]")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
+            bad(f"grad_clip_norm={self.grad_clip_norm} must be > 0 or null")
+        if not 0.0 <= self.ema.decay < 1.0 or self.ema.update_every < 1:
+            bad(f"ema.decay={self.ema.decay} must be in [0, 1) and ema.update_every >= 1")
+        if self.checkpoint.every < 0 or self.checkpoint.keep_last < 0:
+            bad("checkpoint.every and checkpoint.keep_last must be >= 0")
+        if self.logging.every < 1:
+            bad(f"logging.every={self.logging.every} must be >= 1")
+        if self.distributed.strategy not in STRATEGIES:
+            bad(f"distributed.strategy={self.distributed.strategy!r} is not one of {STRATEGIES}")
+        if self.distributed.strategy == "fsdp" and self.ema.enabled:
+            bad("ema.enabled with distributed.strategy='fsdp' is not supported (the EMA would need the full weights "
+                "on every rank); use ddp or disable the EMA")
+        if self.dataset.num_workers < 0:
+            bad(f"dataset.num_workers={self.dataset.num_workers} must be >= 0")
+        if len(tuple(self.optimizer.betas)) != 2:
+            bad(f"optimizer.betas={self.optimizer.betas} must be two numbers")
+        self.optimizer.betas = tuple(float(b) for b in self.optimizer.betas)  # type: ignore[assignment]
+
+    def per_device_batch(self, world_size: int) -> int:
+        """Samples per process per micro-batch; raises when the global batch does not split evenly."""
+        parts = world_size * self.grad_accum_steps
+        if self.batch_size % parts:
+            raise ConfigError(f"batch_size={self.batch_size} does not split over {world_size} process(es) x "
+                              f"grad_accum_steps={self.grad_accum_steps}; use a multiple of {parts}")
+        return self.batch_size // parts
+
+    def policy_config(self):
+        """The resolved :class:`contextvla.config.ContextVLAConfig` (preset + ``policy`` overrides)."""
+        from ..config import ContextVLAConfig
+
+        overrides = copy.deepcopy(self.policy)
+        try:
+            if self.init_from:
+                path = Path(self.init_from) / "config.json"
+                if path.is_file():
+                    cfg = ContextVLAConfig.from_json(path)
+                    return cfg.replace(**overrides) if overrides else cfg
+            return ContextVLAConfig.from_preset(self.policy_preset, **overrides)
+        except ValueError as e:
+            raise ConfigError(f"policy config (policy_preset={self.policy_preset!r}, policy={self.policy}): {e}") from e
+
+    @property
+    def run_name(self) -> str:
+        return self.name or (self.preset if self.preset != "custom" else "run")
+
+    def run_dir(self) -> Path:
+        return Path(self.output_dir) if self.output_dir else Path("runs") / self.run_name
+
+    # ------------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["optimizer"]["betas"] = list(d["optimizer"]["betas"])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        return _build(cls, d, "")
+
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        text = (json.dumps(self.to_dict(), indent=2) + "\n" if path.suffix == ".json"
+                else yaml.safe_dump(self.to_dict(), sort_keys=False))
+        path.write_text(text)
+
+
+# ----------------------------------------------------------------------------------------------
+# building dataclasses from dicts, with type coercion (YAML reads "1e-4" as a string)
+# ----------------------------------------------------------------------------------------------
+def _build(cls: type, d: Any, where: str) -> Any:
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where or cls.__name__}: expected a mapping, got {type(d).__name__}: {d!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {[_join(where, k) for k in unknown]}; "
+                          f"known keys{' under ' + where if where else ''}: {sorted(fields)}")
+    kwargs = {}
+    for name, value in d.items():
+        hint = hints[name]
+        key = _join(where, name)
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = value if isinstance(value, hint) else _build(hint, value, key)
+        else:
+            kwargs[name] = _coerce(hint, value, key)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where or cls.__name__}: {e}") from e
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _coerce(hint: Any, value: Any, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{key}: bad value {value!r}")
+    if hint is Any:
+        return value
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0"):
+            return value.lower() in ("true", "yes", "1")
+        raise ConfigError(f"{key}: expected true/false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        try:
+            f = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}") from None
+        if f != int(f):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return int(f)
+    if hint is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+    if hint is str:
+        if isinstance(value, (dict, list)):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return str(value)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        item = args[0] if args else Any
+        out = [_coerce(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
+        return tuple(out) if origin is tuple else out
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return dict(value)
+    return value
+
+
+# ----------------------------------------------------------------------------------------------
+# files, presets and dotted overrides
+# ----------------------------------------------------------------------------------------------
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as e:
+        raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {e}") from e
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``"a.b.c=value"`` -> ``{"a": {"b": {"c": value}}}``; the value is parsed as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like dotted.key=value (e.g. optimizer.lr=1e-4)")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r}: bad key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: value {raw!r} is not valid YAML: {e}") from e
+    out: dict[str, Any] = {}
+    node = out
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return out
+
+
+def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge (in place on ``base``; returns it). Lists and scalars are replaced."""
+    for k, v in overrides.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            merge(base[k], v)
+        else:
+            base[k] = copy.deepcopy(v)
+    return base
+
+
+def resolve_dict(file_dict: dict[str, Any] | None = None, overrides: Sequence[str] | dict[str, Any] = (),
+                 preset: str | None = None) -> dict[str, Any]:
+    """The merged config dict: defaults <- preset <- file <- overrides."""
+    from .presets import TRAIN_PRESETS, preset_overrides
+
+    file_dict = copy.deepcopy(file_dict or {})
+    over: dict[str, Any] = {}
+    if isinstance(overrides, dict):
+        over = copy.deepcopy(overrides)
+    else:
+        for text in overrides:
+            merge(over, parse_override(text))
+    name = over.get("preset") or preset or file_dict.get("preset") or "custom"
+    d = TrainConfig.__new__(TrainConfig)  # defaults without validation
+    for f in dataclasses.fields(TrainConfig):
+        setattr(d, f.name, f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default)
+    base = TrainConfig.to_dict(d)
+    if name != "custom":
+        if name not in TRAIN_PRESETS:
+            raise ConfigError(f"unknown train preset {name!r}; known: {sorted(TRAIN_PRESETS)}")
+        merge(base, preset_overrides(name))
+    merge(base, file_dict)
+    merge(base, over)
+    base["preset"] = name
+    return base
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] | dict[str, Any] = (),
+                preset: str | None = None) -> TrainConfig:
+    """A validated :class:`TrainConfig` from a YAML/JSON file, a preset and dotted overrides."""
+    file_dict = read_config_file(path) if path is not None else {}
+    d = resolve_dict(file_dict, overrides, preset)
+    if path is not None and not d.get("name"):
+        d["name"] = Path(path).stem
+    cfg = TrainConfig.from_dict(d)
+    cfg.policy_config()  # validate the policy side now, with a clear error
+    return cfg

@@ -1,0 +1,458 @@
+"""The Trainer: one loop from 1 CPU process to many GPUs (accelerate: DDP, or FSDP for pi0 size).
+
+One optimizer step = ``grad_accum_steps`` micro-batches on each of ``world_size`` processes;
+``batch_size`` is the global total (see :mod:`.config`). Determinism: the data order is a pure
+function of (seed, epoch) (:mod:`.data`), and before every micro-batch the python / numpy / torch
+RNGs are re-seeded from (seed, step, micro-batch, rank), so the flow-matching noise and time and any
+dropout of a step do not depend on what ran before. With the weights, optimizer, scheduler and
+data position restored from a checkpoint, a resumed run repeats the uninterrupted one bit for bit
+(on the same hardware and software; ``tests/test_train_resume.py`` checks it on CPU).
+
+Failure behavior: bad configs and dataset/policy disagreements raise :class:`TrainError` in
+:meth:`Trainer.setup`, before any step. A NaN/inf loss or gradient is detected on all ranks
+before the optimizer step and raises :class:`NonFiniteLossError` naming the step; weights are
+checked finite before every save, so no checkpoint holds a corrupted model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import random
+import shutil
+import time
+import warnings
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from . import checkpoint as ckpt_io
+from .config import TrainConfig
+from .data import BatchStream, ShardedBatchSampler, mix_seed
+from .ema import EMA
+from .logging import TrainLogger
+from .setup import (
+    NonFiniteLossError,
+    TrainError,
+    apply_freeze,
+    build_dataset,
+    count_parameters,
+    fsdp_units_present,
+    lacking_stats,
+    make_accelerator,
+    make_optimizer,
+    make_scheduler,
+    needed_stats,
+)
+
+FINAL_DIR = "final"
+
+
+@dataclass
+class TrainResult:
+    run_dir: str
+    step: int  # optimizer steps completed
+    loss: float | None  # loss of the last step run (mean over ranks and micro-batches)
+    final_dir: str | None  # the saved policy (EMA weights if enabled), when the run reached `steps`
+    last_checkpoint: str | None
+    seconds: float
+    world_size: int
+    ranks_agree: bool | None  # DDP: all ranks ended with identical weights (None: not checked)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _same_stats(a: dict, b: dict) -> bool:
+    """Equal as the policy uses them (float32; the policy saves float32-rounded values)."""
+    for key, entry in b.items():
+        for name, value in entry.items():
+            other = a.get(key, {}).get(name)
+            if other is None or not np.array_equal(np.asarray(other, np.float32), np.asarray(value, np.float32)):
+                return False
+    return True
+
+
+def weights_digest(module: torch.nn.Module) -> str:
+    """sha256 over every parameter's bytes, in name order (identical weights <=> identical digest)."""
+    h = hashlib.sha256()
+    for name, p in sorted(module.named_parameters()):
+        h.update(name.encode())
+        h.update(p.detach().to("cpu").contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+class Trainer:
+    """``Trainer(config, resume=False).train()``; ``resume``: True (latest checkpoint of the run
+    directory), a checkpoint directory, or a run directory. ``dataset`` / ``stats`` replace the
+    configured dataset (any torch Dataset yielding the keys of docs/CONTRACTS.md)."""
+
+    def __init__(self, config: TrainConfig, *, resume: bool | str | Path = False, dataset: Dataset | None = None,
+                 stats: dict | None = None):
+        # the run's name and directory are made explicit, so the saved config resumes the same run
+        self.cfg = dataclasses.replace(config, name=config.run_name, output_dir=str(config.run_dir()))
+        self.resume = resume
+        self._dataset_arg, self._stats_arg = dataset, stats
+        self._ready = False
+        self.policy = None
+        self.last_loss: float | None = None
+        self.last_checkpoint: Path | None = None
+
+    # ------------------------------------------------------------------------------------------
+    # setup: everything that can fail on bad input fails here, before the first step
+    # ------------------------------------------------------------------------------------------
+    def setup(self) -> Trainer:
+        if self._ready:
+            return self
+        cfg = self.cfg
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        self.accelerator, self.precision = make_accelerator(cfg)
+        acc = self.accelerator
+        self.rank, self.world_size, self.is_main = acc.process_index, acc.num_processes, acc.is_main_process
+        self.fsdp = acc.distributed_type.name == "FSDP"
+        if cfg.distributed.strategy == "fsdp" and not self.fsdp and self.world_size > 1 and self.is_main:
+            warnings.warn(f"distributed.strategy=fsdp, but accelerate runs {acc.distributed_type.name} here "
+                          "(it shards with FSDP on GPUs only); training continues as plain data parallel")
+        try:
+            self.per_device_batch = cfg.per_device_batch(self.world_size)
+        except ValueError as e:
+            raise TrainError(str(e)) from e
+        self.run_dir = cfg.run_dir()
+        resume_from = ckpt_io.resolve_resume(self.resume, self.run_dir)
+        if self.resume is True and resume_from is None and self.is_main:
+            warnings.warn(f"--resume: {self.run_dir} has no checkpoint yet; starting from step 0")
+        if resume_from is None and ckpt_io.list_checkpoints(self.run_dir) and not cfg.overwrite:
+            raise TrainError(f"{self.run_dir} already has checkpoints; pass --resume to continue that run, "
+                             "overwrite=true to start it over, or choose another output_dir")
+        if self.is_main:
+            if resume_from is None and cfg.overwrite:
+                for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, "tensorboard", "rank_logs"):
+                    shutil.rmtree(self.run_dir / sub, ignore_errors=True)
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            ckpt_io.clean_stale(self.run_dir)
+        acc.wait_for_everyone()
+
+        # --- policy config, data, stats ----------------------------------------------------
+        self.policy_config = cfg.policy_config()
+        if self._dataset_arg is not None:
+            self.dataset, stats = self._dataset_arg, self._stats_arg
+            if stats is None:
+                stats = getattr(self._dataset_arg, "stats", None)
+        else:
+            self.dataset, stats = build_dataset(cfg, self.policy_config, self._stats_arg)
+        if resume_from is not None and (resume_from / "stats.json").is_file():
+            saved = json.loads((resume_from / "stats.json").read_text())  # the stats the run trained with
+            if stats is not None and not _same_stats(stats, saved) and self.is_main:
+                warnings.warn(f"resuming with the normalization stats saved in {resume_from}; they differ from "
+                              "the dataset's current stats")
+            stats = {**(stats or {}), **saved}
+        lacking = lacking_stats(stats or {}, needed_stats(self.policy_config))
+        if lacking:
+            raise TrainError(f"normalization stats lack {lacking} (policy normalization "
+                             f"{self.policy_config.normalization}); pass stats or use 'identity' for that feature")
+        try:
+            self.sampler = ShardedBatchSampler(len(self.dataset), self.per_device_batch, self.world_size, self.rank,
+                                               seed=cfg.seed, shuffle=cfg.dataset.shuffle)
+        except ValueError as e:
+            raise TrainError(str(e)) from e
+
+        # --- the policy ------------------------------------------------------------------------
+        from ..policy import ContextVLAPolicy
+
+        torch.manual_seed(mix_seed(cfg.seed, 0x1417))  # same initialization on every rank
+        try:
+            policy = ContextVLAPolicy(self.policy_config, stats, load_backbone_weights=not (cfg.init_from or resume_from))
+        except ValueError as e:
+            raise TrainError(f"cannot build the policy: {e}") from e
+        if cfg.init_from and resume_from is None:
+            try:
+                ckpt_io.load_weights(policy, Path(cfg.init_from))
+            except (OSError, RuntimeError) as e:
+                raise TrainError(f"init_from={cfg.init_from!r}: cannot load its weights into this policy: {e}") from e
+        if resume_from is not None:
+            ckpt_io.load_weights(policy, resume_from)
+        policy.gradient_checkpointing = bool(cfg.gradient_checkpointing)  # the head's suffix layers
+        vlm = getattr(policy.backbone, "vlm", None)
+        if cfg.gradient_checkpointing and vlm is not None:
+            # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
+            if hasattr(vlm, "activation_checkpointing_enable"):  # transformers >= 5.x
+                vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+            elif hasattr(vlm, "gradient_checkpointing_enable"):
+                vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        self.frozen = apply_freeze(policy, cfg)
+        self.param_counts = count_parameters(policy)
+        self.tied = frozenset(ckpt_io.tied_duplicates(policy))
+        self.ema = EMA(policy, cfg.ema.decay, cfg.ema.warmup) if cfg.ema.enabled else None
+        optimizer = make_optimizer(policy, cfg)
+        if self.fsdp:
+            acc.state.fsdp_plugin.transformer_cls_names_to_wrap = fsdp_units_present(policy, cfg.distributed.fsdp_wrap)
+        self.model, self.optimizer = acc.prepare(policy, optimizer)
+        self.policy = acc.unwrap_model(self.model)
+        if self.ema is not None:
+            self.ema.shadow = {k: v.to(acc.device) for k, v in self.ema.shadow.items()}
+        self.scheduler = make_scheduler(self.optimizer.optimizer, cfg)
+        self.start_step, self.data_position = 0, 0
+        if resume_from is not None:
+            self._restore(resume_from)
+        self.resumed_from = resume_from
+        self._ready = True
+        return self
+
+    def _restore(self, ckpt: Path) -> None:
+        cfg = self.cfg
+        state = ckpt_io.load_training_state(ckpt)
+        self.start_step = int(state["step"])
+        saved_global = int(state["per_device_batch"]) * int(state["world_size"])
+        new_global = self.per_device_batch * self.world_size
+        self.data_position = int(state["data_position"])
+        if saved_global != new_global:  # keep the number of samples seen; the order changes at the seams
+            if self.is_main:
+                warnings.warn(f"resuming with {new_global} samples per micro-batch instead of {saved_global}: "
+                              "the run continues but is not an exact continuation")
+            self.data_position = self.data_position * saved_global // new_global
+        if int(state.get("batch_size", cfg.batch_size)) != cfg.batch_size and self.is_main:
+            warnings.warn(f"batch_size changed from {state['batch_size']} to {cfg.batch_size} on resume")
+        if self.fsdp:
+            self.optimizer.optimizer.load_state_dict(ckpt_io.load_optimizer_shard(ckpt, self.rank))
+        else:
+            self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.ema is not None:
+            ema_state = ckpt_io.load_ema(ckpt)
+            if ema_state is None:
+                warnings.warn(f"{ckpt} has no EMA weights; the EMA restarts from the current weights")
+            else:
+                self.ema.load_state_dict({k: v.to(self.accelerator.device) for k, v in ema_state.items()},
+                                         state.get("ema_num_updates", 0))
+        rng = ckpt_io.load_rng(ckpt, self.rank)
+        if rng is not None:
+            ckpt_io.set_rng_state(rng)
+
+    # ------------------------------------------------------------------------------------------
+    # one optimizer step
+    # ------------------------------------------------------------------------------------------
+    def _seed(self, step: int, micro: int) -> None:
+        s = mix_seed(self.cfg.seed, step, micro, self.rank)
+        random.seed(s)
+        np.random.seed(s % (2 ** 32))
+        torch.manual_seed(s)
+
+    def train_step(self, step: int, next_batch: Callable[[], dict[str, Any]]) -> dict[str, float]:
+        """Run optimizer step ``step + 1`` (``step`` steps are done) on ``grad_accum_steps`` batches
+        from ``next_batch``; returns its metrics. Raises NonFiniteLossError before updating on NaN."""
+        cfg, acc = self.cfg, self.accelerator
+        accum = cfg.grad_accum_steps
+        self.model.train()
+        loss_sum = torch.zeros((), device=acc.device)
+        bad = torch.zeros((), device=acc.device)
+        data_time = 0.0
+        for micro in range(accum):
+            t0 = time.perf_counter()
+            batch = next_batch()
+            data_time += time.perf_counter() - t0
+            self._seed(step, micro)
+            sync = micro == accum - 1 or self.world_size == 1
+            with nullcontext() if sync else acc.no_sync(self.model):
+                loss, _ = self.model(batch)
+                value = loss.detach().float()
+                bad += (~torch.isfinite(value)).float()
+                loss_sum += torch.nan_to_num(value, nan=0.0, posinf=0.0, neginf=0.0)
+                acc.backward(loss / accum)
+        reduced = torch.stack([loss_sum / accum, bad])
+        if self.world_size > 1:
+            reduced = acc.reduce(reduced, reduction="sum")
+        mean_loss = float(reduced[0]) / self.world_size
+        if float(reduced[1]) > 0:
+            raise NonFiniteLossError(step + 1, f"the loss is NaN/inf at step {step + 1} of {cfg.steps} "
+                                     f"({int(reduced[1])} micro-batch(es)); training stopped, this step was not "
+                                     f"applied or saved (last checkpoint: {self.last_checkpoint or 'none'})")
+        max_norm = cfg.grad_clip_norm if cfg.grad_clip_norm is not None else float("inf")
+        grad_norm = float(acc.clip_grad_norm_(self.model.parameters(), max_norm))
+        if not np.isfinite(grad_norm):
+            raise NonFiniteLossError(step + 1, f"the gradient norm is {grad_norm} at step {step + 1} of {cfg.steps}; "
+                                     "training stopped, this step was not applied or saved "
+                                     f"(last checkpoint: {self.last_checkpoint or 'none'})")
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None and (step + 1) % cfg.ema.update_every == 0:
+            self.ema.update(self.policy)
+        self.last_loss = mean_loss
+        return {"loss": mean_loss, "lr": lr, "grad_norm": grad_norm, "data_time": data_time}
+
+    # ------------------------------------------------------------------------------------------
+    # the loop
+    # ------------------------------------------------------------------------------------------
+    def train(self, until_step: int | None = None) -> TrainResult:
+        """Train to ``config.steps`` (or stop after step ``until_step``, saving a checkpoint there)."""
+        self.setup()
+        cfg, acc = self.cfg, self.accelerator
+        end = cfg.steps if until_step is None else min(cfg.steps, int(until_step))
+        step = self.start_step
+        t_start = time.perf_counter()
+        if self.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            cfg.save(self.run_dir / ckpt_io.CONFIG_NAME)
+            self.policy_config.to_json(self.run_dir / "policy_config.json")
+        logger = TrainLogger(self.run_dir, cfg, is_main=self.is_main, total_steps=cfg.steps, start_step=step,
+                             resumed=self.resumed_from is not None)
+        logger.message(self._summary())
+        stream = BatchStream(self.dataset, self.sampler, num_workers=cfg.dataset.num_workers,
+                             pin_memory=bool(cfg.dataset.pin_memory if cfg.dataset.pin_memory is not None
+                                             else acc.device.type == "cuda"),
+                             prefetch_factor=cfg.dataset.prefetch_factor, start=self.data_position)
+        rank_log = self._open_rank_log()
+        saved_at = self.start_step if self.resumed_from is not None else -1
+
+        def next_batch() -> dict[str, Any]:
+            position = stream.position
+            batch = next(stream)
+            if rank_log is not None:
+                idx = batch["index"].tolist() if "index" in batch else None
+                rank_log.write(json.dumps({"step": step + 1, "position": position, "index": idx}) + "\n")
+            return batch
+
+        try:
+            window_t, window_n = time.perf_counter(), 0
+            while step < end:
+                metrics = self.train_step(step, next_batch)
+                step += 1
+                self.data_position = stream.position
+                window_n += 1
+                now = time.perf_counter()
+                steps_per_s = window_n / max(now - window_t, 1e-9)
+                metrics.update(steps_per_s=steps_per_s, samples_per_s=steps_per_s * cfg.batch_size)
+                if window_n >= cfg.logging.every:
+                    window_t, window_n = now, 0
+                logger.log_step(step, metrics)
+                if cfg.checkpoint.every and step % cfg.checkpoint.every == 0 and step < end:
+                    self.save_checkpoint(step)
+                    saved_at = step
+            if step > saved_at:
+                self.save_checkpoint(step)
+            final_dir = self.save_final() if step >= cfg.steps and cfg.checkpoint.save_final else None
+        except NonFiniteLossError as e:
+            logger.message(f"contextvla train: {e}")
+            raise
+        finally:
+            logger.close()
+            stream.close()
+            if rank_log is not None:
+                rank_log.close()
+        agree = self._ranks_agree(step)
+        if self.is_main:
+            logger.save_loss_curve()
+        result = TrainResult(run_dir=str(self.run_dir), step=step, loss=self.last_loss,
+                             final_dir=str(final_dir) if final_dir else None,
+                             last_checkpoint=str(self.last_checkpoint) if self.last_checkpoint else None,
+                             seconds=time.perf_counter() - t_start, world_size=self.world_size, ranks_agree=agree)
+        if self.is_main:
+            (self.run_dir / "result.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+        return result
+
+    # ------------------------------------------------------------------------------------------
+    # saving
+    # ------------------------------------------------------------------------------------------
+    def _check_weights(self, step: int) -> None:
+        ok = torch.ones((), device=self.accelerator.device)
+        for p in self.model.parameters():
+            if p.numel() and not bool(torch.isfinite(p.detach()).all()):
+                ok.zero_()
+                break
+        if self.world_size > 1:
+            ok = self.accelerator.reduce(ok, reduction="sum") / self.world_size
+        if float(ok) < 1.0:
+            raise NonFiniteLossError(step, f"the weights are NaN/inf after step {step} (is the learning rate too "
+                                     "high?); training stopped and nothing was saved for this step "
+                                     f"(last checkpoint: {self.last_checkpoint or 'none'})")
+
+    def save_checkpoint(self, step: int) -> Path:
+        self._check_weights(step)
+        acc = self.accelerator
+        model_state = acc.get_state_dict(self.model) if self.fsdp else None  # collective under FSDP
+        training_state = {
+            "step": step, "data_position": self.data_position, "world_size": self.world_size,
+            "per_device_batch": self.per_device_batch, "grad_accum_steps": self.cfg.grad_accum_steps,
+            "batch_size": self.cfg.batch_size, "seed": self.cfg.seed,
+            "optimizer": None if self.fsdp or not self.is_main else self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "ema_num_updates": self.ema.num_updates if self.ema is not None else 0,
+        }
+        epoch, offset = divmod(self.data_position, self.sampler.batches_per_epoch)
+        trainer_state = {"step": step, "loss": self.last_loss, "lr": self.scheduler.get_last_lr()[0],
+                         "data_position": self.data_position, "epoch": epoch, "batch_in_epoch": offset,
+                         "world_size": self.world_size, "batch_size": self.cfg.batch_size}
+        path = ckpt_io.save_checkpoint(
+            self.run_dir, step, policy=self.policy, rank=self.rank, is_main=self.is_main,
+            barrier=acc.wait_for_everyone, training_state=training_state, trainer_state=trainer_state,
+            train_config=self.cfg, optimizer_shard=self.optimizer.state_dict() if self.fsdp else None,
+            ema_state=self.ema.state_dict() if self.ema is not None else None, model_state=model_state,
+            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last)
+        self.last_checkpoint = path
+        return path
+
+    def save_final(self) -> Path:
+        """``<run>/final``: the policy (EMA weights when enabled), written atomically."""
+        acc = self.accelerator
+        final, tmp = self.run_dir / FINAL_DIR, self.run_dir / f".tmp-{FINAL_DIR}"
+        ctx = self.ema.applied(self.policy) if self.ema is not None else nullcontext()
+        with ctx:
+            model_state = acc.get_state_dict(self.model) if self.fsdp else None
+            if self.is_main:
+                shutil.rmtree(tmp, ignore_errors=True)
+                ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied)
+                self.cfg.save(tmp / ckpt_io.CONFIG_NAME)
+                if final.exists():
+                    shutil.rmtree(final)
+                os.rename(tmp, final)
+        acc.wait_for_everyone()
+        return final
+
+    # ------------------------------------------------------------------------------------------
+    def _open_rank_log(self):
+        if not self.cfg.logging.rank_logs:
+            return None
+        d = self.run_dir / "rank_logs"
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / f"rank{self.rank}.jsonl"
+        return path.open("a" if self.resumed_from is not None else "w")
+
+    def _ranks_agree(self, step: int) -> bool | None:
+        """DDP: all-gather a weights digest and compare (a diverged rank is a bug worth knowing)."""
+        digest = None if self.fsdp else weights_digest(self.policy)
+        if self.cfg.logging.rank_logs and digest is not None:
+            with (self.run_dir / "rank_logs" / f"rank{self.rank}.jsonl").open("a") as f:
+                f.write(json.dumps({"final_step": step, "final_digest": digest}) + "\n")
+        if self.world_size == 1 or digest is None:
+            return None
+        code = torch.tensor([int(digest[:15], 16)], dtype=torch.int64, device=self.accelerator.device)
+        codes = self.accelerator.gather(code).tolist()
+        agree = len(set(codes)) == 1
+        if not agree and self.is_main:
+            warnings.warn(f"the {self.world_size} ranks ended with different weights (digests {codes})")
+        return agree
+
+    def _summary(self) -> str:
+        c, p = self.cfg, self.param_counts
+        frozen = ", ".join(f"{k}={v:,}" for k, v in self.frozen.items()) or "none"
+        where = f"resuming from {self.resumed_from} at step {self.start_step}" if self.resumed_from else "from step 0"
+        return (f"contextvla train: {self.run_dir} | policy {self.policy_config.preset} "
+                f"({p['trainable']:,} trainable / {p['total']:,} params; frozen: {frozen}) | "
+                f"{len(self.dataset)} samples | {self.world_size} process(es) x {self.per_device_batch} x "
+                f"{c.grad_accum_steps} accum = batch {c.batch_size} | {self.precision} on {self.accelerator.device} | "
+                f"{c.steps} steps, {where}")
+
+
+def train(config: TrainConfig, resume: bool | str | Path = False, **kwargs: Any) -> TrainResult:
+    """Shorthand: ``Trainer(config, resume=resume, **kwargs).train()``."""
+    return Trainer(config, resume=resume, **kwargs).train()

@@ -1,0 +1,127 @@
+"""Train presets: the paper's appendix table (ContextVLA, "Hyperparameter details of training in
+simulated robotic tasks") plus small CPU presets.
+
+=====================  ==================  ==================  ==================
+                       pi0 + ContextVLA    pi0-FAST + CVLA     GR00T N1.5 + CVLA
+=====================  ==================  ==================  ==================
+optimizer              AdamW               AdamW               AdamW
+betas                  0.9, 0.95           0.9, 0.95           0.95, 0.999
+weight decay           1e-10               1e-10               1e-5
+learning rate          2.5e-5              2.5e-5              1e-4
+scheduler              cosine decay        cosine decay        cosine decay
+warmup iterations      1000                1000                3000
+batch size             32                  32                  32
+iterations (sim)       60000               30000               60000
+iterations (real)      30000               -                   30000
+=====================  ==================  ==================  ==================
+
+Choices the table leaves open, taken from the anchors: the cosine decays to 10 % of the peak for
+the pi0 family (openpi's ``CosineDecaySchedule``: 2.5e-5 -> 2.5e-6) and to 0 for GR00T (the
+Hugging Face cosine schedule GR00T trains with); gradients are clipped at norm 1.0 (both);
+pi0-FAST normalizes with quantiles (openpi). The ``groot`` preset trains the DiT head
+(``action_head="dit"``, first 12 backbone blocks) on a frozen backbone. ``real`` variants use the
+real-world iteration counts.
+
+``tiny`` and ``cpu-small`` are for tests and CPU demos: the ``tiny`` / ``small`` policy presets,
+fp32, and a schedule short enough to finish in seconds / minutes.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+_PI0: dict[str, Any] = dict(
+    policy_preset="pi0",
+    steps=60000,
+    batch_size=32,
+    grad_clip_norm=1.0,
+    precision="auto",
+    optimizer=dict(name="adamw", lr=2.5e-5, betas=[0.9, 0.95], weight_decay=1e-10),
+    scheduler=dict(name="cosine", warmup_steps=1000, min_lr_ratio=0.1),
+    checkpoint=dict(every=5000, keep_last=3),
+    logging=dict(every=50),
+    dataset=dict(num_workers=8),
+)
+
+
+def _pi0() -> dict[str, Any]:
+    return copy.deepcopy(_PI0)
+
+
+def _pi0_fast() -> dict[str, Any]:
+    d = _pi0()
+    d["steps"] = 30000
+    d["policy"] = dict(action_head="fast",
+                       normalization={"observation.state": "quantile", "action": "quantile"})
+    return d
+
+
+def _groot() -> dict[str, Any]:
+    d = _pi0()
+    d["optimizer"] = dict(name="adamw", lr=1e-4, betas=[0.95, 0.999], weight_decay=1e-5)
+    d["scheduler"] = dict(name="cosine", warmup_steps=3000, min_lr_ratio=0.0)
+    d["policy"] = dict(action_head="dit", dit_backbone_layers=12, dit_freeze_backbone=True)
+    d["freeze"] = dict(backbone=True)
+    return d
+
+
+def _real(base) -> Any:
+    def f() -> dict[str, Any]:
+        d = base()
+        d["steps"] = 30000
+        return d
+
+    return f
+
+
+def _cpu_small() -> dict[str, Any]:
+    # The `small` policy (a few M parameters, 64 px, 8 frames, 2 cameras) on 2 CPU cores.
+    return dict(
+        policy_preset="cpu-small",
+        steps=2000,
+        batch_size=16,
+        grad_clip_norm=1.0,
+        precision="fp32",
+        device="cpu",
+        optimizer=dict(name="adamw", lr=3e-4, betas=[0.9, 0.95], weight_decay=1e-4),
+        scheduler=dict(name="cosine", warmup_steps=100, min_lr_ratio=0.1),
+        checkpoint=dict(every=500, keep_last=2),
+        logging=dict(every=10),
+        dataset=dict(num_workers=2),
+    )
+
+
+def _tiny() -> dict[str, Any]:
+    # Seconds on a CPU: for tests and smoke runs.
+    return dict(
+        policy_preset="tiny",
+        steps=20,
+        batch_size=4,
+        grad_clip_norm=1.0,
+        precision="fp32",
+        device="cpu",
+        optimizer=dict(name="adamw", lr=1e-3, betas=[0.9, 0.95], weight_decay=1e-4),
+        scheduler=dict(name="cosine", warmup_steps=5, min_lr_ratio=0.1),
+        checkpoint=dict(every=10, keep_last=2),
+        logging=dict(every=1),
+        dataset=dict(num_workers=0),
+    )
+
+
+TRAIN_PRESETS = {
+    "pi0": _pi0,
+    "pi0-real": _real(_pi0),
+    "pi0-fast": _pi0_fast,
+    "groot": _groot,
+    "groot-real": _real(_groot),
+    "cpu-small": _cpu_small,
+    "tiny": _tiny,
+}
+
+
+def preset_overrides(name: str) -> dict[str, Any]:
+    """The overrides a train preset applies on the :class:`~.config.TrainConfig` defaults."""
+    if name not in TRAIN_PRESETS:
+        raise ValueError(f"unknown train preset {name!r}; known: {sorted(TRAIN_PRESETS)}")
+    return TRAIN_PRESETS[name]()

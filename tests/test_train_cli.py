@@ -1,0 +1,120 @@
+"""`contextvla train` end to end on a dataset written by our own writer; freezing; the loader-vs-step benchmark."""
+
+import json
+
+import pytest
+import torch
+import yaml
+
+from contextvla.cli import main
+from contextvla.data.bench import write_synthetic_dataset
+from contextvla.policy import ContextVLAPolicy
+from contextvla.train import Trainer, load_config, loader_vs_step
+from contextvla.train.checkpoint import list_checkpoints
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=2, length=16,
+                                   image_size=(32, 32), state_dim=4, action_dim=3)
+
+
+def test_cli_train_resume_and_run_dir(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    config = tmp_path / "exp.yaml"
+    config.write_text(yaml.safe_dump({"preset": "tiny", "dataset": {"path": str(dataset)}, "output_dir": str(run),
+                                      "batch_size": 2, "steps": 6, "checkpoint": {"every": 2, "keep_last": 1}}))
+    assert main(["train", "--config", str(config), "--until-step", "2", "optimizer.lr=5e-4",
+                 "logging.progress_bar=false"]) == 0
+    # an override right after --resume is not taken for its optional PATH
+    assert main(["train", "--config", str(config), "--until-step", "4", "--resume", "optimizer.lr=5e-4",
+                 "logging.progress_bar=false"]) == 0
+    assert [p.name for p in list_checkpoints(run)] == ["step_00000004"]
+    capsys.readouterr()
+    # resume from the run directory alone: the resolved config saved there is used
+    assert main(["train", "--resume", str(run)]) == 0
+    out = capsys.readouterr().out
+    result = json.loads(out[out.rindex("{\n"):])
+    assert result["step"] == 6 and result["final_dir"] == str(run / "final")
+
+    saved = yaml.safe_load((run / "train_config.yaml").read_text())
+    assert saved["optimizer"]["lr"] == 5e-4 and saved["preset"] == "tiny" and saved["output_dir"] == str(run)
+    assert json.loads((run / "policy_config.json").read_text())["preset"] == "tiny"
+    assert (run / "loss_curve.png").stat().st_size > 1000
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]
+    assert {"loss", "lr", "grad_norm", "steps_per_s", "samples_per_s"} <= set(records[0])
+    policy = ContextVLAPolicy.from_pretrained(run / "final")
+    assert policy.normalizer.stats["action"]["mean"]
+
+    # --print-config and a bad override exit cleanly
+    assert main(["train", "--config", str(config), "--print-config", "steps=3"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["steps"] == 3
+    assert main(["train", "--config", str(config), "optimizer.lrr=1"]) == 2
+    assert "optimizer.lrr" in capsys.readouterr().err
+    assert main(["train", "--config", str(config), f"output_dir={tmp_path / 'other'}", "dataset.path=/nope"]) == 2
+    assert "dataset path does not exist" in capsys.readouterr().err
+
+
+def test_freeze_vision_tower_and_grad_checkpointing(dataset, tmp_path):
+    cfg = load_config(preset="tiny", overrides=[
+        f"dataset.path={dataset}", f"output_dir={tmp_path}", "batch_size=2", "steps=2", "freeze.vision_tower=true",
+        "gradient_checkpointing=true", "logging.progress_bar=false", "logging.tensorboard=false",
+        "logging.loss_curve=false"])
+    trainer = Trainer(cfg).setup()
+    before = {n: p.detach().clone() for n, p in trainer.policy.named_parameters()}
+    assert trainer.policy.gradient_checkpointing
+    assert trainer.policy.backbone.vlm.model.vision_tower.encoder.gradient_checkpointing  # HF layers too
+    trainer.train()
+    after = dict(trainer.policy.named_parameters())
+    vision = [n for n in before if ".vision_tower." in n]
+    assert vision and all(torch.equal(before[n], after[n]) for n in vision)
+    assert not any(after[n].requires_grad for n in vision)
+    expert = [n for n in before if n.startswith("head.")]
+    assert any(not torch.equal(before[n], after[n]) for n in expert)
+    assert trainer.param_counts["frozen"] == sum(before[n].numel() for n in vision)
+
+
+def test_loader_vs_step_report(tmp_path):
+    report = loader_vs_step({"preset": "tiny", "batch_size": 2}, loader_batches=3, train_steps=2,
+                            synthetic_episodes=1, synthetic_length=12)
+    json.dumps(report)
+    assert report["loader"]["samples_per_s"] > 0 and report["train"]["steps_per_s"] > 0
+    assert report["bottleneck"] in ("data loader", "train step")
+    assert report["setup"]["num_frames"] == 4 and report["setup"]["cameras"] == ["front", "wrist"]
+
+
+class InMemory(torch.utils.data.Dataset):
+    """Any Dataset with the keys of docs/CONTRACTS.md trains (here: random 4-frame windows, tiny preset shapes)."""
+
+    def __len__(self):
+        return 8
+
+    def __getitem__(self, i):
+        g = torch.Generator().manual_seed(i)
+        item = {f"observation.images.{c}": torch.rand(4, 3, 32, 32, generator=g) for c in ("front", "wrist")}
+        item.update({f"observation.images.{c}_is_pad": torch.tensor([j < 3 - i % 4 for j in range(4)])
+                     for c in ("front", "wrist")})
+        item.update({"observation.state": torch.randn(4, generator=g), "action": torch.randn(8, 3, generator=g),
+                     "action_is_pad": torch.arange(8) > 5, "task": "stack", "index": torch.tensor(i)})
+        return item
+
+
+def test_in_memory_dataset_and_bf16_autocast(tmp_path):
+    stats = {k: {"mean": [0.0] * d, "std": [1.0] * d} for k, d in (("observation.state", 4), ("action", 3))}
+    cfg = load_config(preset="tiny", overrides=[f"output_dir={tmp_path}", "batch_size=2", "steps=2", "precision=bf16",
+                                                "logging.progress_bar=false", "logging.loss_curve=false"])
+    trainer = Trainer(cfg, dataset=InMemory(), stats=stats)
+    result = trainer.train()
+    assert trainer.precision == "bf16" and trainer.accelerator.mixed_precision == "bf16"
+    assert result.step == 2 and result.loss is not None and result.loss == result.loss
+    assert ContextVLAPolicy.from_pretrained(result.final_dir).normalizer.stats["action"]["std"] == [1.0] * 3
