@@ -13,8 +13,10 @@ from pathlib import Path
 from typing import Any
 
 MODES = ("single", "full", "contextvla", "drop")
+BACKBONE_FAMILIES = ("paligemma", "qwen2_5_vl")
 ACTION_HEADS = ("flow", "fast", "dit")
 NORM_MODES = ("mean_std", "quantile", "identity")
+FAST_FALLBACKS = ("hold", "zeros", "raise")
 
 
 @dataclass
@@ -52,6 +54,41 @@ class BackboneConfig:
     vocab_size: int = 257152
     # A local directory or hub id to load weights from (``from_pretrained``); None = random init.
     pretrained: str | None = None
+    # --- Qwen2.5-VL only (family="qwen2_5_vl", see backbones/qwen2_5_vl.py; PaliGemma ignores these) ------
+    # ``vision`` then describes the Qwen ViT (``patch_size``: its patches before merging) and ``text`` the
+    # Qwen2 decoder (``head_dim`` must be hidden_size / num_attention_heads; q/k/v have biases).
+    spatial_merge_size: int = 2  # m: m x m ViT patches merge into one LLM token (tokens/view = (H/(p*m)) * (W/(p*m)))
+    temporal_patch_size: int = 2  # a still image is repeated this many times (depth of the ViT's Conv3d)
+    window_size: int = 112  # side of the ViT's attention windows, in pixels
+    fullatt_block_indexes: list[int] = field(default_factory=lambda: [7, 15, 23, 31])  # ViT blocks with full attention
+    mrope_section: list[int] = field(default_factory=lambda: [16, 24, 24])  # (t, h, w) shares of head_dim / 2
+    tie_word_embeddings: bool = False  # lm_head is embed_tokens (Qwen2.5-VL-3B base: True; official ContextVLA: False)
+
+    @property
+    def token_patch_size(self) -> int:
+        """Pixels per side of one LLM image token: the ViT patch, times the merge for Qwen2.5-VL."""
+        return self.vision.patch_size * (self.spatial_merge_size if self.family == "qwen2_5_vl" else 1)
+
+    def problems(self) -> list[str]:
+        """What is wrong with the backbone fields (empty if nothing)."""
+        if self.family not in BACKBONE_FAMILIES:
+            return [f"backbone.family={self.family!r} is not one of {BACKBONE_FAMILIES}"]
+        if self.family != "qwen2_5_vl":
+            return []
+        t, out = self.text, []
+        if t.hidden_size % t.num_attention_heads or t.head_dim != t.hidden_size // t.num_attention_heads:
+            out.append(f"qwen2_5_vl: text.head_dim={t.head_dim} must equal text.hidden_size / num_attention_heads "
+                       f"({t.hidden_size} / {t.num_attention_heads}); Qwen2 derives it")
+        if t.num_attention_heads % t.num_key_value_heads:
+            out.append(f"qwen2_5_vl: num_attention_heads={t.num_attention_heads} is not a multiple of "
+                       f"num_key_value_heads={t.num_key_value_heads}")
+        if len(self.mrope_section) != 3 or sum(self.mrope_section) != t.head_dim // 2:
+            out.append(f"qwen2_5_vl: mrope_section={self.mrope_section} must be 3 sizes (t, h, w) summing to "
+                       f"head_dim / 2 = {t.head_dim // 2}")
+        if self.window_size % self.token_patch_size:
+            out.append(f"qwen2_5_vl: window_size={self.window_size} is not a multiple of patch_size * "
+                       f"spatial_merge_size = {self.token_patch_size}")
+        return out
 
 
 @dataclass
@@ -97,6 +134,24 @@ class ContextVLAConfig:
     # --- decoder ----------------------------------------------------------------------------
     action_head: str = "flow"  # flow | fast | dit
     num_inference_steps: int = 10
+    # --- pi0-FAST head (action_head="fast"; see heads/fast.py) ------------------------------
+    fast_tokenizer: str | None = None  # directory of a fitted FAST tokenizer (`contextvla fit-fast`)
+    fast_max_decode_len: int = 256  # most tokens greedy decoding generates (FAST tokens + end marker)
+    fast_skip_tokens: int = 128  # FAST token t -> backbone id vocab_size - 1 - fast_skip_tokens - t
+    fast_decode_fallback: str = "hold"  # invalid decode -> "hold" | "zeros" | "raise" (flagged, never silent)
+    fast_constrained_decoding: bool = False  # mask greedy decoding to sequences that always decode
+    # --- GR00T-style DiT head (action_head="dit"; see heads/dit.py) -------------------------
+    dit_backbone_layers: int | None = None  # L: backbone blocks kept (None = all); GR00T N1.5 keeps 12
+    dit_freeze_backbone: bool = True  # GR00T N1.5 trains only the head
+    dit_hidden_size: int = 1536  # DiT width (GR00T: 32 heads x 48)
+    dit_num_layers: int = 16  # DiT blocks: even ones cross-attend to the VL features, odd ones self-attend
+    dit_num_heads: int = 32  # heads of the DiT and of the VL self-attention stack
+    dit_vl_self_attn_layers: int = 4  # self-attention blocks over the VL features before the DiT (0 = none)
+    dit_num_future_tokens: int = 32  # learned tokens between the state token and the action tokens
+    dit_num_embodiments: int = 1  # size of the per-embodiment state/action encoder bank
+    dit_embodiment_id: int = 0  # embodiment used when a batch carries no "embodiment_id"
+    dit_num_inference_steps: int = 4  # Euler steps from t=0 (noise) to t=1
+    dit_timestep_buckets: int = 1000  # t is discretized to int(t * buckets) for the DiT's conditioning
     # --- language ---------------------------------------------------------------------------
     tokenizer: str = "bytes"  # "bytes" (built in, no download) or a HF tokenizer dir / hub id
     max_text_len: int = 48
@@ -114,6 +169,9 @@ class ContextVLAConfig:
     # ------------------------------------------------------------------------------------------
     @property
     def num_layers(self) -> int:
+        """Backbone blocks the policy runs: all of them, or the first ``dit_backbone_layers`` for the DiT head."""
+        if self.action_head == "dit" and self.dit_backbone_layers is not None:
+            return self.dit_backbone_layers
         return self.backbone.text.num_hidden_layers
 
     @property
@@ -132,7 +190,7 @@ class ContextVLAConfig:
 
     @property
     def tokens_per_view(self) -> int:
-        p = self.backbone.vision.patch_size
+        p = self.backbone.token_patch_size
         return (self.image_size[0] // p) * (self.image_size[1] // p)
 
     def validate(self) -> None:
@@ -147,6 +205,7 @@ class ContextVLAConfig:
             bad(f"num_frames={self.num_frames} must be >= 1")
         if self.frame_stride < 1:
             bad(f"frame_stride={self.frame_stride} must be >= 1")
+        self._validate_heads(bad)
         if self.mode in ("contextvla", "drop") and not 1 <= self.compress_layer < self.num_layers:
             bad(
                 f"compress_layer={self.compress_layer} must be in [1, {self.num_layers - 1}] "
@@ -156,7 +215,9 @@ class ContextVLAConfig:
             bad("cameras must name at least one camera")
         if len(set(self.cameras)) != len(self.cameras):
             bad(f"cameras has duplicates: {self.cameras}")
-        p = self.backbone.vision.patch_size
+        for problem in self.backbone.problems():
+            bad(problem)
+        p = self.backbone.token_patch_size
         if self.image_size[0] % p or self.image_size[1] % p:
             bad(f"image_size={self.image_size} is not a multiple of the patch size {p}")
         if self.image_size[0] != self.image_size[1]:
@@ -183,6 +244,33 @@ class ContextVLAConfig:
                 f"{t.num_hidden_layers}, expert {e.num_attention_heads}/{e.num_key_value_heads}/"
                 f"{e.head_dim}/{e.num_hidden_layers})"
             )
+
+    def _validate_heads(self, bad) -> None:
+        """The pi0-FAST and DiT fields (checked whatever the head, so a saved config is always valid)."""
+        if self.fast_tokenizer is not None and not isinstance(self.fast_tokenizer, str):
+            bad(f"fast_tokenizer must be a directory path (str) or None, got {self.fast_tokenizer!r}")
+        if self.fast_max_decode_len < 1:
+            bad(f"fast_max_decode_len={self.fast_max_decode_len} must be >= 1")
+        if not 0 <= self.fast_skip_tokens < self.backbone.vocab_size:
+            bad(f"fast_skip_tokens={self.fast_skip_tokens} must be in [0, vocab_size={self.backbone.vocab_size})")
+        if self.fast_decode_fallback not in FAST_FALLBACKS:
+            bad(f"fast_decode_fallback={self.fast_decode_fallback!r} is not one of {FAST_FALLBACKS}")
+        n_blocks = self.backbone.text.num_hidden_layers
+        if self.dit_backbone_layers is not None and not 1 <= self.dit_backbone_layers <= n_blocks:
+            bad(f"dit_backbone_layers={self.dit_backbone_layers} must be in [1, {n_blocks}] (or None for all)")
+        for name in ("dit_hidden_size", "dit_num_layers", "dit_num_heads", "dit_num_embodiments",
+                     "dit_num_inference_steps", "dit_timestep_buckets"):
+            if getattr(self, name) < 1:
+                bad(f"{name}={getattr(self, name)} must be >= 1")
+        if self.dit_vl_self_attn_layers < 0 or self.dit_num_future_tokens < 0:
+            bad("dit_vl_self_attn_layers and dit_num_future_tokens must be >= 0")
+        if self.dit_hidden_size % self.dit_num_heads:
+            bad(f"dit_hidden_size={self.dit_hidden_size} is not a multiple of dit_num_heads={self.dit_num_heads}")
+        if self.action_head == "dit" and self.dit_vl_self_attn_layers and self.backbone.text.hidden_size % self.dit_num_heads:
+            bad(f"the VL self-attention runs at the backbone width {self.backbone.text.hidden_size}, which is not a "
+                f"multiple of dit_num_heads={self.dit_num_heads}")
+        if not 0 <= self.dit_embodiment_id < self.dit_num_embodiments:
+            bad(f"dit_embodiment_id={self.dit_embodiment_id} must be in [0, dit_num_embodiments={self.dit_num_embodiments})")
 
     # ------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -274,6 +362,15 @@ def _tiny() -> dict[str, Any]:
         n_action_steps=4,
         num_inference_steps=4,
         max_text_len=48,
+        # heads: pi0-FAST (a tokenizer must still be named) and a 3-of-4-block DiT (n=2 < L=3)
+        fast_max_decode_len=40,
+        dit_backbone_layers=3,
+        dit_hidden_size=32,
+        dit_num_layers=2,
+        dit_num_heads=2,
+        dit_vl_self_attn_layers=1,
+        dit_num_future_tokens=4,
+        dit_num_embodiments=2,
     )
 
 
@@ -300,6 +397,15 @@ def _small() -> dict[str, Any]:
         n_action_steps=5,
         num_inference_steps=10,
         max_text_len=48,
+        # heads: trained from scratch here, so the DiT head trains its (4-of-6-block) backbone too
+        fast_max_decode_len=64,
+        dit_backbone_layers=4,
+        dit_freeze_backbone=False,
+        dit_hidden_size=96,
+        dit_num_layers=4,
+        dit_num_heads=4,
+        dit_vl_self_attn_layers=1,
+        dit_num_future_tokens=8,
     )
 
 
@@ -330,4 +436,62 @@ def _pi0() -> dict[str, Any]:
     )
 
 
-PRESETS = {"tiny": _tiny, "small": _small, "cpu-small": _small, "pi0": _pi0}
+def _qwen_tiny() -> dict[str, Any]:
+    # The tiny preset on a Qwen2.5-VL backbone (random init, seconds on a CPU): 32 px images, 4 px ViT
+    # patches merged 2x2 (16 tokens per view), 16 px ViT windows (2x2 merged tokens), 4 decoder blocks.
+    d = _tiny()
+    d["backbone"] = dict(
+        family="qwen2_5_vl",
+        vision=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, patch_size=4),
+        text=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=4, num_attention_heads=4,
+                  num_key_value_heads=2, head_dim=16, rope_theta=1000000.0),
+        vocab_size=1024,
+        spatial_merge_size=2, temporal_patch_size=2, window_size=16, fullatt_block_indexes=[1],
+        mrope_section=[2, 3, 3], tie_word_embeddings=False,
+    )
+    # the flow expert shares attention with the backbone: same heads / kv heads / head_dim / depth
+    d["expert"] = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=4, num_attention_heads=4,
+                       num_key_value_heads=2, head_dim=16)
+    return d
+
+
+def _qwen_3b() -> dict[str, Any]:
+    # The official ContextVLA model's dimensions: Qwen2.5-VL-3B (ViT 32 blocks w1280, Qwen2 36 blocks w2048,
+    # 16 heads / 2 kv heads, head_dim 128, mRoPE (16, 24, 24), rope_theta 1e6) with the vocabulary expanded to
+    # 153713 for 2048 FAST tokens (ids 151665..153712, untied lm_head), 8 frames x 3 views, n = 2, LIBERO
+    # H = 10, D = 7 (huiwon/ContextVLA-3B-Qwen2.5VL-FAST; load it with backbone.pretrained, see
+    # backbones/qwen_checkpoint.py). fast_skip_tokens=0 puts our FAST ids on that same range.
+    return dict(
+        backbone=dict(
+            family="qwen2_5_vl",
+            vision=dict(hidden_size=1280, intermediate_size=3420, num_hidden_layers=32, num_attention_heads=16,
+                        patch_size=14),
+            text=dict(hidden_size=2048, intermediate_size=11008, num_hidden_layers=36, num_attention_heads=16,
+                      num_key_value_heads=2, head_dim=128, rope_theta=1000000.0, rms_norm_eps=1e-6),
+            vocab_size=153713,
+            spatial_merge_size=2, temporal_patch_size=2, window_size=112, fullatt_block_indexes=[7, 15, 23, 31],
+            mrope_section=[16, 24, 24], tie_word_embeddings=False,
+        ),
+        expert=dict(hidden_size=1024, intermediate_size=4096, num_hidden_layers=36, num_attention_heads=16,
+                    num_key_value_heads=2, head_dim=128),
+        num_frames=8,
+        compress_layer=2,
+        cameras=["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"],
+        image_size=[224, 224],
+        state_dim=8,
+        action_dim=7,
+        max_state_dim=32,
+        max_action_dim=32,
+        action_horizon=10,
+        n_action_steps=10,
+        action_head="fast",
+        fast_skip_tokens=0,
+        fast_max_decode_len=256,
+        tokenizer="Qwen/Qwen2.5-VL-3B-Instruct",
+        max_text_len=64,
+        normalization={"observation.state": "quantile", "action": "quantile"},
+    )
+
+
+PRESETS = {"tiny": _tiny, "small": _small, "cpu-small": _small, "pi0": _pi0, "qwen_tiny": _qwen_tiny,
+           "qwen_3b": _qwen_3b}

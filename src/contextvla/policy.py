@@ -19,9 +19,9 @@ from safetensors.torch import load_model, save_model
 from torch import nn
 
 from . import context
-from .backbones.paligemma import PaliGemmaBackbone
+from .backbones import build_backbone
 from .config import ContextVLAConfig
-from .heads import build_head
+from .heads import build_head, checkpoint_overrides
 from .history import FrameHistory
 from .normalize import Normalizer, Stats
 from .text import make_tokenizer, tokenize_prompts
@@ -38,8 +38,10 @@ class ContextVLAPolicy(nn.Module):
     def __init__(self, config: ContextVLAConfig, stats: Stats | None = None, *, load_backbone_weights: bool = True):
         super().__init__()
         self.config = config
-        self.backbone = PaliGemmaBackbone(config.backbone, config.image_size[0], load_pretrained=load_backbone_weights)
+        self.backbone = build_backbone(config, load_pretrained=load_backbone_weights)
         self.head = build_head(config)
+        if hasattr(self.head, "attach"):  # e.g. the DiT head truncates and freezes the backbone
+            self.head.attach(self.backbone)
         self.normalizer = Normalizer(config.normalization, stats,
                                      dims={STATE_KEY: config.state_dim, ACTION_KEY: config.action_dim})
         self.tokenizer = make_tokenizer(config.tokenizer)
@@ -47,7 +49,7 @@ class ContextVLAPolicy(nn.Module):
             raise ValueError(f"tokenizer {config.tokenizer!r} has {self.tokenizer.vocab_size} ids, more than the "
                              f"backbone vocabulary ({config.backbone.vocab_size})")
         self.gradient_checkpointing = False
-        self._history = FrameHistory(config.num_frames, config.frame_stride)
+        self._history = FrameHistory(config.input_frames, config.frame_stride)
         self._queue: deque[torch.Tensor] = deque()
 
     # ------------------------------------------------------------------------------------------
@@ -64,7 +66,12 @@ class ContextVLAPolicy(nn.Module):
     def prepare_observation(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """Validate and convert a batch: images (B, T, V, 3, H, W), frame_pad (B, T), state (B, max_S), text."""
         cfg = self.config
+        # ``single`` reads only the current frame: it takes a 1-frame batch, or a num_frames batch
+        # whose past frames it ignores (so one dataset can feed every mode).
         t_expected = cfg.num_frames
+        first = next((torch.as_tensor(batch[IMAGE_KEY.format(c)]) for c in cfg.cameras if IMAGE_KEY.format(c) in batch), None)
+        if cfg.mode == "single" and first is not None and first.ndim == 5 and first.shape[1] == 1:
+            t_expected = 1
         h, w = cfg.image_size
         device = self.device
         if "task" not in batch:
@@ -105,7 +112,8 @@ class ContextVLAPolicy(nn.Module):
         state = self._vector(batch, STATE_KEY, b, cfg.state_dim, cfg.max_state_dim)
         ids, valid = tokenize_prompts(self.tokenizer, self.head.prompts(list(tasks), state), cfg.max_text_len)
         return {"images": torch.stack(views, dim=2), "frame_pad": pads.to(device), "state": state,
-                "text_ids": ids.to(device), "text_valid": valid.to(device)}
+                "text_ids": ids.to(device), "text_valid": valid.to(device),
+                "head_inputs": {k: batch[k] for k in getattr(self.head, "batch_keys", ()) if k in batch}}
 
     def _vector(self, batch: Mapping[str, Any], key: str, b: int, dim: int, max_dim: int) -> torch.Tensor:
         if key not in batch:
@@ -155,18 +163,20 @@ class ContextVLAPolicy(nn.Module):
         actions, mask = self.prepare_actions(batch, obs["state"].shape[0])
         prefix = self.encode(obs)
         loss = self.head.loss(self.backbone, prefix, obs["state"], actions, mask, noise=noise, t=time,
-                              checkpoint=self.gradient_checkpointing)
+                              checkpoint=self.gradient_checkpointing, **obs["head_inputs"])
         return loss, {"loss": float(loss.detach())}
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
         """(B, H, action_dim) un-normalized actions. The same ``noise`` (B, H, max_action_dim) gives the same actions."""
         obs = self.prepare_observation(batch)
-        return self.decode(self.encode(obs), obs["state"], noise)
+        return self.decode(self.encode(obs), obs["state"], noise, **obs["head_inputs"])
 
-    def decode(self, prefix: context.Prefix, state: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Head output for a computed prefix, un-normalized to (B, H, action_dim)."""
-        x = self.head.predict(self.backbone, prefix, state, noise)
+    def decode(self, prefix: context.Prefix, state: torch.Tensor, noise: torch.Tensor | None = None,
+               **head_inputs: Any) -> torch.Tensor:
+        """Head output for a computed prefix, un-normalized to (B, H, action_dim).
+        ``head_inputs``: the head's ``batch_keys`` entries (e.g. the DiT's ``embodiment_id``)."""
+        x = self.head.predict(self.backbone, prefix, state, noise, **head_inputs)
         return self.normalizer.unnormalize(ACTION_KEY, x[..., : self.config.action_dim])
 
     # ------------------------------------------------------------------------------------------
@@ -175,6 +185,8 @@ class ContextVLAPolicy(nn.Module):
     def reset(self) -> None:
         self._history.reset()
         self._queue.clear()
+        if hasattr(self.head, "reset"):
+            self.head.reset()
 
     def push_observation(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """Add one control step's frames to the history; returns the current multi-frame batch."""
@@ -213,6 +225,8 @@ class ContextVLAPolicy(nn.Module):
         d.mkdir(parents=True, exist_ok=True)
         self.config.to_json(d / CONFIG_NAME)
         save_model(self, str(d / WEIGHTS_NAME))
+        if hasattr(self.head, "save_assets"):  # e.g. the FAST tokenizer
+            self.head.save_assets(d)
         if self.normalizer.stats:
             (d / STATS_NAME).write_text(json.dumps(self.normalizer.stats, indent=2) + "\n")
         return d
@@ -225,6 +239,13 @@ class ContextVLAPolicy(nn.Module):
         return load_pi0(path_or_repo_id, **overrides)
 
     @classmethod
+    def from_paligemma(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
+        """Backbone from a plain Hugging Face PaliGemma checkpoint, freshly initialised action expert."""
+        from .pretrained import load_paligemma
+
+        return load_paligemma(path_or_repo_id, **overrides)
+
+    @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> "ContextVLAPolicy":
         d = Path(directory)
@@ -232,9 +253,15 @@ class ContextVLAPolicy(nn.Module):
             if not (d / name).is_file():
                 raise FileNotFoundError(f"{d / name} not found: not a contextvla checkpoint directory")
         config = ContextVLAConfig.from_json(d / CONFIG_NAME)
+        head_assets = checkpoint_overrides(config, d)  # e.g. the FAST tokenizer saved in the checkpoint
+        if head_assets:
+            config = config.replace(**head_assets)
         if overrides:
             config = config.replace(**overrides)
         stats = json.loads((d / STATS_NAME).read_text()) if (d / STATS_NAME).is_file() else None
         policy = cls(config, stats, load_backbone_weights=False)
-        missing, unexpected = load_model(policy, str(d / WEIGHTS_NAME), strict=True, device=str(map_location))
+        from .pretrained import cast_like_file
+
+        cast_like_file(policy, d / WEIGHTS_NAME)  # a bf16 checkpoint stays bf16
+        load_model(policy, str(d / WEIGHTS_NAME), strict=True, device=str(map_location))
         return policy.to(map_location)
