@@ -141,7 +141,10 @@ def encode_current(backbone: nn.Module, cfg: ContextVLAConfig, past: PastCache |
     kinds = torch.cat([torch.full((n_vis,), VISUAL, device=device),
                        torch.full((text_valid.shape[1],), TEXT, device=device)])
     own_valid = torch.cat([torch.ones(b, n_vis, dtype=torch.bool, device=device), text_valid], dim=1)
-    next_position = start + n_vis + text_valid.long().sum(dim=1)
+    if hasattr(backbone, "next_position"):  # e.g. Qwen2.5-VL: text positions do not follow the slots 1:1
+        next_position = backbone.next_position(start + n_vis, text_valid)
+    else:
+        next_position = start + n_vis + text_valid.long().sum(dim=1)
 
     past_layers = cfg.past_layers if past is not None else 0
     kv, valid, lengths = [], [], []
