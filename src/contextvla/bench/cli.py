@@ -1,0 +1,165 @@
+"""``contextvla bench latency | train | data``: JSON benchmarks (a PNG bar chart next to the JSON).
+
+Examples::
+
+    contextvla bench latency --preset cpu-small --frames 8 --views 2 --reps 20 --threads 2 --out outputs/bench/latency.json
+    contextvla bench latency --preset pi0 --device cuda --dtype bfloat16 --out outputs/bench/latency-pi0.json
+    contextvla bench train --preset cpu-small --batch 8 --out outputs/bench/train.json
+    contextvla bench data --workers 2 --out outputs/bench/data.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _common(p: argparse.ArgumentParser, out: str) -> None:
+    p.add_argument("--preset", default="cpu-small", help="config preset: tiny, small (= cpu-small), pi0 (default cpu-small)")
+    p.add_argument("--frames", type=int, default=8, help="frames per window, current included (default 8)")
+    p.add_argument("--views", type=int, default=2, help="camera views per frame (default 2)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2; 0 = leave torch's default)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:i] (default cpu)")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                   help="backbone and head dtype (default float32)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="config override, VALUE as JSON, nested fields with dots (e.g. num_inference_steps=1, "
+                        "expert.hidden_size=64); repeatable")
+    p.add_argument("--out", default=out, help=f"JSON output file; the PNG goes next to it (default {out})")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench_command", metavar="BENCH")
+    lat = sub.add_parser("latency", help="milliseconds per policy call: single / full / contextvla / contextvla+cache",
+                         description="Median and p90 ms per policy call (same process, same weights).")
+    _common(lat, "outputs/bench/latency.json")
+    lat.add_argument("--reps", type=int, default=20, help="timed calls per row (default 20)")
+    lat.add_argument("--warmup", type=int, default=3, help="untimed calls per row first (default 3)")
+    lat.add_argument("--batch", type=int, default=1, help="batch size per call (default 1: one robot)")
+    lat.add_argument("--heads", default="flow", help="comma-separated action heads (default flow)")
+    lat.add_argument("--compress-layer", type=int, default=None, help="n (default: the preset's)")
+    lat.add_argument("--background", action="store_true",
+                     help="prepare the cached past in the worker thread (default: inline between calls)")
+    lat.add_argument("--extra-rows", default="", help="comma-separated optional rows: full+cache, drop")
+    lat.add_argument("--no-phases", action="store_true", help="skip the per-phase breakdown")
+    lat.add_argument("--phase-reps", type=int, default=None, help="reps of the phase breakdown (default max(5, reps/2))")
+
+    tr = sub.add_parser("train", help="training step time and peak memory: single / full / contextvla n=1,2,4",
+                        description="Median step time (forward + backward + AdamW) and peak memory (one "
+                                    "subprocess per configuration).")
+    _common(tr, "outputs/bench/train.json")
+    tr.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
+    tr.add_argument("--steps", type=int, default=10, help="timed steps per configuration (default 10)")
+    tr.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
+    tr.add_argument("--head", default="flow", help="action head (default flow)")
+    tr.add_argument("--compress-layers", default="1,2,4", help="n values for contextvla (default 1,2,4)")
+    tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2)")
+    tr.add_argument("--timing", choices=["interleaved", "isolated"], default=None,
+                    help="interleaved: all configurations round-robin in this process (default on CPU); isolated: "
+                         "each in its own subprocess (default on CUDA)")
+    tr.add_argument("--memory-steps", type=int, default=2, help="steps of the per-configuration memory run when "
+                    "timing is interleaved (default 2)")
+    tr.add_argument("--in-process", action="store_true",
+                    help="measure memory in this process too (faster; peak memory is then approximate)")
+
+    da = sub.add_parser("data", help="data-loader throughput (samples/s of multi-frame windows)",
+                        description="Samples/s of multi-frame, multi-camera windows through a torch DataLoader.")
+    da.add_argument("--root", default=None, help="a LeRobot v3 dataset directory (default: a synthetic one)")
+    da.add_argument("--workers", type=int, default=2, help="DataLoader workers (default 2)")
+    da.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
+    da.add_argument("--batches", type=int, default=20, help="timed batches (default 20)")
+    da.add_argument("--frames", type=int, default=8, help="frames per window (default 8)")
+    da.add_argument("--frame-stride", type=int, default=1, help="control steps between frames (default 1)")
+    da.add_argument("--out", default="outputs/bench/data.json", help="JSON output file")
+    parser.set_defaults(_bench_parser=parser)
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """["a=1", "b.c=\"x\""] -> {"a": 1, "b": {"c": "x"}} (a value that is not JSON stays a string)."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        *parents, leaf = key.strip().split(".")
+        d = out
+        for part in parents:
+            d = d.setdefault(part, {})
+        d[leaf] = value
+    return out
+
+
+def _csv(s: str) -> list[str]:
+    return [x.strip() for x in s.split(",") if x.strip()]
+
+
+def run(args: argparse.Namespace) -> int:
+    cmd = getattr(args, "bench_command", None)
+    if cmd is None:
+        args._bench_parser.print_help()
+        return 2
+    try:
+        if cmd == "latency":
+            return _latency(args)
+        if cmd == "train":
+            return _train(args)
+        return _data(args)
+    except (ValueError, RuntimeError) as e:
+        print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
+        return 1
+
+
+def _latency(args: argparse.Namespace) -> int:
+    from . import latency
+
+    result = latency.run_latency(
+        args.preset, frames=args.frames, views=args.views, reps=args.reps, warmup=args.warmup,
+        threads=args.threads or None, device=args.device, dtype=args.dtype, heads=_csv(args.heads),
+        batch_size=args.batch, compress_layer=args.compress_layer, background=args.background,
+        extra_rows=_csv(args.extra_rows), phases=not args.no_phases, phase_reps=args.phase_reps,
+        seed=args.seed, overrides=parse_overrides(args.overrides))
+    print(latency.format_table(result))
+    out, png = latency.write_outputs(result, args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0 if any("rows" in r for r in result["heads"].values()) else 1
+
+
+def _train(args: argparse.Namespace) -> int:
+    from . import train_step
+
+    result = train_step.run_train(
+        args.preset, frames=args.frames, views=args.views, batch=args.batch, steps=args.steps, warmup=args.warmup,
+        threads=args.threads or None, device=args.device, dtype=args.dtype, head=args.head,
+        compress_layers=[int(n) for n in _csv(args.compress_layers)],
+        rows=_csv(args.rows) if args.rows else None, timing=args.timing, isolate=not args.in_process,
+        memory_steps=args.memory_steps, seed=args.seed, overrides=parse_overrides(args.overrides))
+    print(train_step.format_table(result))
+    out, png = train_step.write_outputs(result, args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def _data(args: argparse.Namespace) -> int:
+    try:
+        from ..data.bench import loader_throughput
+    except ImportError as e:
+        print(f"contextvla bench data: the data-loader benchmark (contextvla.data.bench.loader_throughput) is not "
+              f"available in this version ({e})", file=sys.stderr)
+        return 1
+    result = loader_throughput(args.root, num_workers=args.workers, batch_size=args.batch, num_batches=args.batches,
+                               num_frames=args.frames, frame_stride=args.frame_stride)
+    result = {"benchmark": "data", **result}
+    for k, v in result.items():
+        print(f"  {k}: {v:.2f}" if isinstance(v, float) else f"  {k}: {v}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,381 @@
+"""Streaming inference: one control step at a time, with the past computed off the critical path.
+
+Blocks < n are causal over frames, so the past window o[t-k..t-1] of the next inference call
+can be run through them (``context.encode_past``: per-layer keys/values and the context token)
+as soon as its last frame has arrived, before o[t] exists. At the call only the current frame
+(all views) + text (+ state) go through the backbone (``context.encode_current`` attending to
+the cached ``PastCache``) and the head decodes. The same two functions serve training and
+uncached inference, so cached and uncached actions agree (tests check it, fp32, every mode).
+
+Timeline (frame_stride s, a call every N = n_action_steps control steps, a frame every step)::
+
+    step:     ... t-s ........ t (call) ...... t+N-s ........ t+N (call)
+    work:          past(t) ready   current(t)      past(t+N) ready   current(t+N)
+
+- Each frame's image tokens are computed once (the vision tower on that frame only) and kept in
+  a ``FrameHistory`` (episode start: the first frame replicated and flagged as padding, exactly
+  as the policy and the dataset do).
+- After a call at step t the next call is expected at t + N (``select_action``: when the action
+  queue runs out; ``predict_chunk``: ``next_call_in`` steps later). The past of that call is
+  prepared as soon as its frames have all arrived: inline at the end of the public call that
+  completed it (``background=False``), or in a worker thread (``background=True``; on CUDA the
+  worker uses its own stream). A call that finds no matching prepared past (first step, a call
+  at an unexpected step) computes it on the critical path: the result is the same, only slower.
+- Modes: ``single`` (nothing to cache), ``full`` (the past through all blocks), ``contextvla``
+  and ``drop`` (the past through blocks < n).
+
+Several ``StreamingPolicy`` objects may share one policy (e.g. one per client connection): the
+policy is only read; each wrapper owns its history, queue, prepared cache, worker and stream.
+The policy should be in eval mode (as for ``ContextVLAPolicy.select_action``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import weakref
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import torch
+
+from .. import context
+from ..history import FrameHistory
+from ..text import tokenize_prompts
+
+IMAGE_KEY = "observation.images.{}"
+STATE_KEY = "observation.state"
+
+
+@dataclass(eq=False)  # identity semantics: the same frame pads several window slots
+class _Frame:
+    """One control step's frames: pixels until embedded, then the image tokens."""
+
+    step: int
+    pixels: torch.Tensor | None  # (B, V, 3, H, W) float in [0, 1] on the policy's device
+    tokens: torch.Tensor | None = None  # (B, V*P, D)
+
+
+@dataclass
+class _Prepared:
+    key: tuple[int, ...]  # episode steps of the past slots (negative = padding)
+    future: Future
+
+
+def _now() -> float:
+    return time.perf_counter()
+
+
+class StreamingPolicy:
+    """Stateful deployment wrapper over a shared, read-only ``ContextVLAPolicy``.
+
+    ``select_action(obs, noise=None) -> (B, action_dim)`` and ``reset()`` as the policy;
+    ``predict_chunk(obs, noise=None) -> (B, H, action_dim)`` pushes the frame and returns the
+    whole un-normalized chunk now; ``push_observation(obs)`` only pushes a frame (a control step
+    without a call); ``prepare()`` waits until the next call's past is ready. ``timings`` holds
+    the last call's ``critical_ms`` (its wall time: current frame + text through the backbone,
+    and the head), ``waited_ms`` (part of it spent waiting for the worker), ``prepare_ms``
+    (off-path work done for it: past frames' image tokens and ``encode_past``), ``cache_hit``.
+
+    ``obs`` holds one frame per camera, ``observation.images.<camera>`` (B, 3, H, W) float in
+    [0, 1] or uint8, ``observation.state`` (B, state_dim) and ``task`` (list of B str).
+    """
+
+    def __init__(self, policy: Any, *, background: bool = False, next_call_in: int | None = None):
+        self.policy = policy
+        self.config = policy.config
+        self.background = bool(background)
+        self.next_call_in = int(next_call_in or self.config.n_action_steps)
+        if self.next_call_in < 1:
+            raise ValueError(f"next_call_in={self.next_call_in} must be >= 1")
+        self._history = FrameHistory(self.config.num_frames, self.config.frame_stride)
+        self._by_step: dict[int, _Frame] = {}  # the frames a future window may still need
+        self._queue: deque[torch.Tensor] = deque()
+        self._prepared: _Prepared | None = None
+        self._last_job: Future | None = None
+        self._next_call = 0
+        self._batch_size: int | None = None
+        self._lock = threading.Lock()
+        self._prep_ms = 0.0
+        self._executor: ThreadPoolExecutor | None = None
+        self._finalizer: weakref.finalize | None = None
+        self._stream = None
+        self._main_stream = None
+        self.timings: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------------------------------
+    # public API
+    # ------------------------------------------------------------------------------------------
+    @property
+    def steps(self) -> int:
+        """Frames pushed since the last reset."""
+        return self._history.steps
+
+    def reset(self) -> None:
+        """Start a new episode (history, action queue and prepared cache are dropped)."""
+        self._drain(raise_errors=False)
+        self._history.reset()
+        self._by_step.clear()
+        self._queue.clear()
+        self._prepared = None
+        self._next_call = 0
+        self._batch_size = None
+        with self._lock:
+            self._prep_ms = 0.0
+        self.timings = {}
+
+    @torch.no_grad()
+    def select_action(self, obs: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
+        """One control step: push the frame; when the queue is empty, run the policy and refill it."""
+        if self._queue:
+            frame = self._push(obs)
+            action = self._queue.popleft()
+            self._after_push(frame)
+            return action
+        t0 = _now()
+        frame = self._push(obs)
+        chunk = self._infer(obs, frame, noise, t0)
+        n = self.config.n_action_steps
+        self._queue.extend(chunk[:, :n].transpose(0, 1))
+        self._next_call = frame.step + n
+        self._maybe_prepare()
+        return self._queue.popleft()
+
+    @torch.no_grad()
+    def predict_chunk(self, obs: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Push the frame and return the full un-normalized chunk (B, H, action_dim) now.
+
+        The next call is expected ``next_call_in`` pushes later (``push_observation`` for the
+        steps in between); a call at another step is still exact, its past is computed on the path.
+        """
+        t0 = _now()
+        frame = self._push(obs)
+        chunk = self._infer(obs, frame, noise, t0)
+        self._next_call = frame.step + self.next_call_in
+        self._maybe_prepare()
+        return chunk
+
+    @torch.no_grad()
+    def push_observation(self, obs: Mapping[str, Any]) -> None:
+        """A control step without a call: keep the frame (and prepare the next call when it can)."""
+        self._after_push(self._push(obs))
+
+    def prepare(self) -> None:
+        """Block until the off-critical-path work scheduled so far (the next call's past) is done."""
+        self._maybe_prepare()
+        self._drain()
+
+    def close(self) -> None:
+        """Stop the worker thread (the wrapper still works afterwards, inline)."""
+        self._drain(raise_errors=False)
+        if self._finalizer is not None:
+            self._finalizer()
+        self._executor = None
+        self.background = False
+
+    def __enter__(self) -> "StreamingPolicy":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------------------
+    # frames
+    # ------------------------------------------------------------------------------------------
+    @property
+    def _uses_past(self) -> bool:
+        return self.config.past_layers > 0
+
+    def _push(self, obs: Mapping[str, Any]) -> _Frame:
+        cfg = self.config
+        h, w = cfg.image_size
+        device = self.policy.device
+        views, b = [], None
+        for cam in cfg.cameras:
+            key = IMAGE_KEY.format(cam)
+            if key not in obs:
+                raise ValueError(f"observation is missing {key!r} (policy cameras {list(cfg.cameras)})")
+            img = torch.as_tensor(obs[key])
+            if img.ndim != 4 or tuple(img.shape[1:]) != (3, h, w):
+                raise ValueError(f"{key}: expected one frame per sample (B, C, H, W) = (B, 3, {h}, {w}), "
+                                 f"got {tuple(img.shape)}")
+            if b is None:
+                b = img.shape[0]
+            elif img.shape[0] != b:
+                raise ValueError(f"{key}: batch size {img.shape[0]} differs from the other cameras' ({b})")
+            if img.dtype == torch.uint8:
+                img = img.float() / 255.0
+            elif not img.is_floating_point():
+                raise ValueError(f"{key}: expected float in [0, 1] or uint8, got {img.dtype}")
+            else:
+                lo, hi = float(img.detach().min()), float(img.detach().max())
+                if not (lo >= 0.0 and hi <= 1.0):
+                    raise ValueError(f"{key}: values must lie in [0, 1] (got min {lo:.3g}, max {hi:.3g}); "
+                                     "divide uint8 images by 255")
+            views.append(img.to(device, torch.float32))
+        if self._batch_size is None:
+            self._batch_size = b
+        elif b != self._batch_size:
+            raise ValueError(f"batch size changed from {self._batch_size} to {b} within an episode (call reset())")
+        frame = _Frame(step=self._history.steps, pixels=torch.stack(views, dim=1))
+        self._history.push(frame)
+        if self._uses_past:
+            self._by_step[frame.step] = frame
+            oldest = frame.step - (cfg.num_frames - 1) * cfg.frame_stride  # no future window reaches further back
+            for s in [s for s in self._by_step if 0 < s < oldest]:
+                del self._by_step[s]  # step 0 stays: it pads every window near the episode start
+        return frame
+
+    def _after_push(self, frame: _Frame) -> None:
+        """A push without a call: embed the frame off the path, and prepare the next call if possible."""
+        if self._uses_past:
+            self._submit(lambda: self._embed([frame]))
+            self._maybe_prepare()
+
+    def _embed(self, frames: list[_Frame]) -> None:
+        """Image tokens for the frames that have none yet, in one vision-tower call."""
+        todo = [f for f in dict.fromkeys(frames) if f.tokens is None]  # (identity-unique, in order)
+        if not todo:
+            return
+        pixels = torch.stack([f.pixels for f in todo], dim=1)  # (B, m, V, 3, H, W)
+        tokens = context.embed_frames(self.policy.backbone, pixels)
+        if tokens.is_cuda:  # on the worker's stream: the main stream reads the tokens later, and the pixels'
+            tokens.record_stream(self._main_stream or torch.cuda.current_stream(tokens.device))  # blocks are
+            for f in todo:  # released here while this stream may still be reading them
+                f.pixels.record_stream(torch.cuda.current_stream(tokens.device))
+        for j, f in enumerate(todo):
+            f.tokens = tokens[:, j]
+            f.pixels = None
+
+    # ------------------------------------------------------------------------------------------
+    # the call
+    # ------------------------------------------------------------------------------------------
+    def _infer(self, obs: Mapping[str, Any], frame: _Frame, noise: torch.Tensor | None, t0: float) -> torch.Tensor:
+        policy, cfg, bb = self.policy, self.config, self.policy.backbone
+        state, ids, valid = self._text_and_state(obs, frame.pixels.shape[0])
+        waited, hit = 0.0, None
+        past = None
+        if self._uses_past:
+            self._embed([frame])  # the current frame: the only vision-tower work on the path
+            key = tuple(self._history.step_indices()[:-1])
+            prepared, self._prepared = self._prepared, None
+            if prepared is not None and prepared.key == key:
+                tw = _now()
+                past = prepared.future.result()
+                waited, hit = (_now() - tw) * 1e3, True
+            else:
+                self._drain()  # nothing may touch the frames meanwhile
+                items, pads = self._history.window()
+                past = self._encode_past(items[:-1], pads[:-1])
+                hit = False
+        else:
+            frame.tokens = context.embed_frames(bb, frame.pixels[:, None])[:, 0]
+            frame.pixels = None
+        prefix = context.encode_current(bb, cfg, past, frame.tokens, bb.embed_text(ids), valid)
+        head_inputs = {k: obs[k] for k in getattr(policy.head, "batch_keys", ()) if k in obs}  # e.g. DiT's embodiment_id
+        chunk = policy.decode(prefix, state, noise, **head_inputs)
+        if chunk.is_cuda:
+            torch.cuda.current_stream(chunk.device).synchronize()
+        with self._lock:
+            prep, self._prep_ms = self._prep_ms, 0.0
+        self.timings = {"critical_ms": (_now() - t0) * 1e3, "waited_ms": waited, "prepare_ms": prep,
+                        "cache_hit": hit, "step": frame.step}
+        return chunk
+
+    def _text_and_state(self, obs: Mapping[str, Any], b: int):
+        policy, cfg = self.policy, self.config
+        if "task" not in obs:
+            raise ValueError("observation has no 'task' (list[str], one instruction per sample)")
+        tasks = obs["task"]
+        if isinstance(tasks, str):
+            raise ValueError("observation['task'] must be a list of strings, got a single str")
+        if len(tasks) != b:
+            raise ValueError(f"observation['task'] has {len(tasks)} entries for a batch of {b} frames")
+        state = policy._vector(obs, STATE_KEY, b, cfg.state_dim, cfg.max_state_dim)
+        ids, valid = tokenize_prompts(policy.tokenizer, policy.head.prompts(list(tasks), state), cfg.max_text_len)
+        return state, ids.to(state.device), valid.to(state.device)
+
+    def _encode_past(self, items: list[_Frame], pads: list[bool]) -> context.PastCache:
+        self._embed(items)
+        embeds = torch.stack([f.tokens for f in items], dim=1)  # (B, T-1, V*P, D)
+        pad = torch.tensor(pads, dtype=torch.bool, device=embeds.device).expand(embeds.shape[0], -1)
+        return context.encode_past(self.policy.backbone, self.config, embeds, pad)
+
+    # ------------------------------------------------------------------------------------------
+    # preparation of the next call
+    # ------------------------------------------------------------------------------------------
+    def _maybe_prepare(self) -> None:
+        if not self._uses_past or self._history.steps == 0:
+            return
+        s, newest = self._next_call, self._history.steps - 1
+        if s <= newest or s - self.config.frame_stride > newest:
+            return  # the expected call has passed, or its last past frame has not arrived yet
+        idx = self._history.step_indices(at_step=s)[:-1]
+        key = tuple(idx)
+        if self._prepared is not None and self._prepared.key == key:
+            return
+        items = [self._by_step[max(i, 0)] for i in idx]
+        pads = [i < 0 for i in idx]
+        self._prepared = _Prepared(key, self._submit(lambda: self._encode_past(items, pads)))
+
+    def _submit(self, fn: Callable[[], Any]) -> Future:
+        if not self.background:
+            fut: Future = Future()
+            fut.set_result(self._timed(fn, None))
+        else:
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="contextvla-prepare")
+                self._finalizer = weakref.finalize(self, self._executor.shutdown, wait=False)
+                if self.policy.device.type == "cuda":
+                    self._main_stream = torch.cuda.current_stream(self.policy.device)
+                    self._stream = torch.cuda.Stream(device=self.policy.device)
+            ready = None
+            if self._stream is not None:  # the worker's stream waits for what the main stream queued so far
+                ready = torch.cuda.Event()
+                ready.record(torch.cuda.current_stream(self.policy.device))
+            fut = self._executor.submit(self._timed, fn, ready)
+        self._last_job = fut
+        return fut
+
+    def _timed(self, fn: Callable[[], Any], ready: Any) -> Any:
+        t = _now()
+        with torch.no_grad():  # grad mode is per thread
+            if ready is None:  # inline, or a CPU worker
+                out = fn()
+                if self.policy.device.type == "cuda":
+                    torch.cuda.current_stream(self.policy.device).synchronize()  # time the work, not its launch
+            else:
+                with torch.cuda.stream(self._stream):
+                    self._stream.wait_event(ready)
+                    out = fn()
+                self._stream.synchronize()
+                _record_stream(out, self._main_stream)  # made on this stream, read on the main one
+        with self._lock:
+            self._prep_ms += (_now() - t) * 1e3
+        return out
+
+    def _drain(self, raise_errors: bool = True) -> None:
+        job = self._last_job
+        if job is None:
+            return
+        try:
+            job.result()
+        except Exception:
+            if raise_errors:
+                raise
+        if self._last_job is job:
+            self._last_job = None
+
+
+def _record_stream(obj: Any, stream: Any) -> None:
+    if isinstance(obj, torch.Tensor):
+        if obj.is_cuda:
+            obj.record_stream(stream)
+    elif isinstance(obj, context.PastCache):
+        for k, v in obj.kv:
+            _record_stream(k, stream)
+            _record_stream(v, stream)
+        for t in (obj.valid, obj.frame_ids, obj.hidden, obj.context, obj.context_valid):
+            _record_stream(t, stream)

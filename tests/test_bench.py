@@ -1,0 +1,95 @@
+"""The benchmarks run on the tiny preset and write well-formed JSON (no timing assertions)."""
+
+import json
+
+import pytest
+
+from contextvla.bench import latency, train_step
+from contextvla.cli import main
+
+
+def test_latency_bench_writes_json_and_png(tmp_path, capsys):
+    out = tmp_path / "lat.json"
+    rc = main(["bench", "latency", "--preset", "tiny", "--frames", "4", "--reps", "2", "--warmup", "1",
+               "--extra-rows", "full+cache", "--phase-reps", "1", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "contextvla+cache" in printed and "speedup vs full" in printed
+    res = json.loads(out.read_text())
+    assert res["benchmark"] == "latency" and res["preset"] == "tiny" and res["reps"] == 2
+    flow = res["heads"]["flow"]
+    assert set(flow["rows"]) == {"single", "full", "contextvla", "contextvla+cache", "full+cache"}
+    for name, row in flow["rows"].items():
+        assert row["median_ms"] > 0 and row["p90_ms"] >= row["median_ms"] and len(row["samples_ms"]) == 2
+        assert flow["ratios"][name]["speedup_vs_full"] > 0 and flow["ratios"][name]["vs_single"] > 0
+    cache = flow["rows"]["contextvla+cache"]
+    assert cache["prepare_median_ms"] > 0 and cache["cache_hits"] == cache["calls"] - 1  # all but the first
+    assert cache["max_abs_diff_vs_uncached"] <= 1e-5
+    assert flow["rows"]["full+cache"]["max_abs_diff_vs_uncached"] <= 1e-5
+    assert set(flow["targets"]) == {"cache_speedup_vs_full >= 3", "cache_vs_single <= 1.15"}
+    assert set(flow["phases"]["contextvla"]) >= {"vision_ms", "past_blocks_ms", "current_blocks_lt_n_ms",
+                                                 "current_blocks_ge_n_ms", "expert_ms"}
+    assert flow["config"]["num_frames"] == 4 and flow["config"]["tokens_per_frame"] == 32
+    assert res["paper_table5_ms"]["contextvla+cache"] == 96.3
+    assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_latency_unknown_head_is_reported_not_fatal():
+    res = latency.run_latency("tiny", frames=2, reps=1, warmup=0, heads=("nope",), log=None)
+    assert "error" in res["heads"]["nope"]
+    assert "skipped" in latency.format_table(res)
+
+
+def test_train_bench_in_process_writes_json_and_png(tmp_path):
+    out = tmp_path / "train.json"
+    rc = main(["bench", "train", "--preset", "tiny", "--frames", "4", "--batch", "2", "--steps", "1", "--warmup", "0",
+               "--in-process", "--memory-steps", "1", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["benchmark"] == "train" and res["batch"] == 2 and res["timing"] == "interleaved"
+    assert list(res["rows"]) == ["single", "full", "contextvla-n1", "contextvla-n2"]
+    assert "contextvla-n4" in res["skipped"]  # tiny has 4 blocks: n must be < 4
+    for row in res["rows"].values():
+        assert row["median_ms"] > 0 and row["peak_rss_mb"] > 0 and row["params"] > 0
+    assert res["rows"]["single"]["num_frames"] == 1 and res["rows"]["full"]["past_layers"] == 4
+    assert res["rows"]["contextvla-n1"]["past_layers"] == 1
+    assert "n2_speedup_vs_full >= 3" in res["targets"]
+    assert out.with_suffix(".png").exists()
+
+
+def test_train_bench_measures_each_config_in_a_subprocess():
+    res = train_step.run_train("tiny", frames=2, batch=1, steps=1, warmup=0, rows=["contextvla-n2"],
+                               timing="isolated", log=None)
+    row = res["rows"]["contextvla-n2"]
+    assert res["memory_isolated"] and row["timing"] == "isolated" and row["median_ms"] > 0
+    assert row["rss_delta_mb"] is not None and row["peak_rss_mb"] >= row["rss_delta_mb"]
+
+
+def test_bench_data_calls_the_loader_benchmark(tmp_path, monkeypatch, capsys):
+    import contextvla.data.bench as data_bench
+
+    seen = {}
+
+    def fake(root, **kw):
+        seen.update(kw, root=root)
+        return {"samples_per_s": 123.0, "num_frames": kw["num_frames"]}
+
+    monkeypatch.setattr(data_bench, "loader_throughput", fake)
+    out = tmp_path / "data.json"
+    assert main(["bench", "data", "--workers", "0", "--frames", "3", "--out", str(out)]) == 0
+    assert seen["num_workers"] == 0 and seen["num_frames"] == 3 and seen["root"] is None
+    assert json.loads(out.read_text()) == {"benchmark": "data", "samples_per_s": 123.0, "num_frames": 3}
+    monkeypatch.delattr(data_bench, "loader_throughput")
+    assert main(["bench", "data", "--out", str(out)]) == 1
+    assert "not available" in capsys.readouterr().err
+
+
+def test_bench_without_subcommand_prints_help():
+    assert main(["bench"]) == 2
+
+
+@pytest.mark.parametrize("xs,median,p90", [([3.0, 1.0, 2.0], 2.0, 2.8), ([5.0], 5.0, 5.0)])
+def test_summarize(xs, median, p90):
+    s = latency.summarize(xs)
+    assert s["median_ms"] == pytest.approx(median) and s["p90_ms"] == pytest.approx(p90)
+    assert s["samples_ms"] == xs
