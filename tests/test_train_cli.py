@@ -118,3 +118,17 @@ def test_in_memory_dataset_and_bf16_autocast(tmp_path):
     assert trainer.precision == "bf16" and trainer.accelerator.mixed_precision == "bf16"
     assert result.step == 2 and result.loss is not None and result.loss == result.loss
     assert ContextVLAPolicy.from_pretrained(result.final_dir).normalizer.stats["action"]["std"] == [1.0] * 3
+
+
+def test_dataset_conventions_travel_into_the_checkpoint(tmp_path):
+    """Conventions the dataset declares end up in the trained policy's config (and so get checked at eval)."""
+    from contextvla.sim.generate import generate_dataset
+
+    data = generate_dataset("clench", 1, tmp_path / "clench", workers=1, seed=0, image_size=32, progress=False)
+    cfg = load_config(preset="tiny", overrides=[
+        f"dataset.path={data}", f"output_dir={tmp_path / 'run'}", "batch_size=2", "steps=1",
+        "policy.state_dim=4", "policy.action_dim=4", "policy.tokenizer=words", "logging.progress_bar=false"])
+    result = Trainer(cfg).train()
+    conv = ContextVLAPolicy.from_pretrained(result.final_dir).config.conventions
+    assert (conv.image_orientation, conv.gripper, conv.action_space, conv.fps) == ("upright", "+1=close",
+                                                                                    "ee_pos_abs", 20)

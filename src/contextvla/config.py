@@ -409,6 +409,35 @@ def _small() -> dict[str, Any]:
     )
 
 
+def _demo() -> dict[str, Any]:
+    # The quickstart policy (~0.7M parameters): small enough that two policies train in parallel on
+    # 2 CPU cores in minutes. 64 px images with 16 px patches, 4 backbone blocks (n = 2), word tokens.
+    return dict(
+        backbone=dict(
+            vision=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2, patch_size=16),
+            text=dict(hidden_size=96, intermediate_size=192, num_hidden_layers=4, num_attention_heads=2,
+                      num_key_value_heads=1, head_dim=48),
+            vocab_size=1024,
+        ),
+        expert=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=4, num_attention_heads=2,
+                    num_key_value_heads=1, head_dim=48),
+        num_frames=8,
+        frame_stride=2,
+        compress_layer=2,
+        cameras=["front", "wrist"],
+        image_size=[64, 64],
+        state_dim=4,
+        action_dim=4,
+        max_state_dim=4,
+        max_action_dim=4,
+        action_horizon=10,
+        n_action_steps=5,
+        num_inference_steps=10,
+        tokenizer="words",
+        max_text_len=32,
+    )
+
+
 def _pi0() -> dict[str, Any]:
     # The real pi0 dimensions: PaliGemma-3B/224 (SigLIP so400m/14 + Gemma 2B) and the Gemma 300M action expert.
     return dict(
@@ -493,5 +522,5 @@ def _qwen_3b() -> dict[str, Any]:
     )
 
 
-PRESETS = {"tiny": _tiny, "small": _small, "cpu-small": _small, "pi0": _pi0, "qwen_tiny": _qwen_tiny,
+PRESETS = {"tiny": _tiny, "demo": _demo, "small": _small, "cpu-small": _small, "pi0": _pi0, "qwen_tiny": _qwen_tiny,
            "qwen_3b": _qwen_3b}

@@ -1,80 +1,279 @@
-"""``contextvla demo``: a first look at the policy API on a CPU in about a minute.
+"""``contextvla demo``: ContextVLA against a single-frame policy on the built-in ``pnp-twice`` task.
 
-Builds the ``tiny`` ContextVLA policy (random weights), trains it for a few steps on one
-synthetic multi-frame batch, prints the loss going down, and samples an action chunk; then shows
-what the context compression does to the sequence length at each backbone block.
+What it does, on a CPU, from nothing:
+
+1. generates scripted demonstrations of ``pnp-twice`` (LeRobot v3 dataset, reused if present);
+2. trains two ``demo``-preset policies with identical settings side by side (one process and one
+   CPU thread each): ContextVLA (8 frames at stride 2, context token at block 2) and
+   single-frame (mode ``single``);
+3. evaluates both on the same seeds, and again with the handover check (the scripted expert does
+   the first grasp, then the policy: a memoryless policy cannot know where the cube came from);
+4. prints one table (success, partial success, latency per policy call, train time) and writes
+   ``summary.json``/``summary.md``, bar charts, the two training curves and one rollout mp4 per
+   policy into ``--out``.
+
+Every number comes from this run. ``--quick`` instead runs the core API on the ``tiny`` preset in
+seconds (no simulator). Each stage is skipped when its output already exists, so an interrupted
+demo resumes where it stopped (``--fresh`` starts over).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
-import torch
-from tqdm import tqdm
+TASK = "pnp-twice"
+HANDOVER_PHASE = "carry_to_b"  # the expert has grasped the cube on A and starts carrying it to B
+RUNS = {"contextvla": ["policy.mode=contextvla"], "single": ["policy.mode=single"]}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=int, default=50, help="training steps on the synthetic batch")
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where the demo writes its files")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output directory")
+    p.add_argument("--episodes", type=int, default=120, help="demonstrations to generate")
+    p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes per policy and check")
     p.add_argument("--seed", type=int, default=0)
-
-
-def synthetic_batch(cfg, batch_size: int = 4, seed: int = 0) -> dict:
-    g = torch.Generator().manual_seed(seed)
-    h, w = cfg.image_size
-    batch = {f"observation.images.{c}": torch.rand(batch_size, cfg.num_frames, 3, h, w, generator=g)
-             for c in cfg.cameras}
-    batch["observation.state"] = torch.randn(batch_size, cfg.state_dim, generator=g)
-    # a smooth target chunk per sample
-    t = torch.linspace(0, 1, cfg.action_horizon)
-    phase = torch.rand(batch_size, 1, cfg.action_dim, generator=g) * 6.28
-    batch["action"] = torch.sin(t[None, :, None] * 3 + phase)
-    batch["task"] = ["pick up the cube"] * batch_size
-    return batch
+    p.add_argument("--fresh", action="store_true", help="delete --out first")
+    p.add_argument("--quick", action="store_true", help="only the core API on the tiny preset (seconds)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra train-config override for both runs, e.g. policy.compress_layer=1")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.quick:
+        return quick(args)
+    start = time.perf_counter()
+    out: Path = args.out
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"contextvla demo: {TASK}, {args.episodes} demonstrations, {args.steps} steps x 2 policies, "
+          f"{args.eval_episodes} evaluation episodes -> {out}")
+    data = generate(out / "data" / TASK, args)
+    timings = train_both(data, out / "runs", args)
+    results = evaluate_all(out, args)
+    summary = summarize(out, results, timings, time.perf_counter() - start, args)
+    print(summary)
+    print(f"total wall time {(time.perf_counter() - start) / 60:.1f} min; files in {out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+def generate(path: Path, args: argparse.Namespace) -> Path:
+    from .sim.generate import generate_dataset
+
+    if (path / "meta" / "info.json").is_file():
+        print(f"[1/4] dataset: reusing {path}")
+        return path
+    print("[1/4] generating scripted demonstrations")
+    return generate_dataset(TASK, args.episodes, path, workers=2, seed=args.seed, overwrite=True)
+
+
+def train_both(data: Path, runs: Path, args: argparse.Namespace) -> dict[str, float]:
+    """Two training processes side by side; a combined progress bar from their metrics logs."""
+    from tqdm import tqdm
+
+    print("[2/4] training ContextVLA and single-frame side by side (1 CPU thread each)")
+    procs: dict[str, tuple[subprocess.Popen, float, Any]] = {}
+    timings: dict[str, float] = {}
+    for name, extra in RUNS.items():
+        run_dir = runs / name
+        if (run_dir / "final" / "model.safetensors").is_file():
+            timings[name] = _read_json(run_dir / "demo_train_time.json").get("seconds", float("nan"))
+            print(f"  {name}: reusing {run_dir / 'final'}")
+            continue
+        cmd = [sys.executable, "-m", "contextvla", "train", "--preset", "cpu-demo", f"dataset.path={data}",
+               f"output_dir={run_dir}", f"steps={args.steps}", f"batch_size={args.batch_size}",
+               f"seed={args.seed}", "overwrite=true", *extra, *args.overrides]
+        run_dir.mkdir(parents=True, exist_ok=True)
+        log = open(run_dir / "demo_train.log", "w")
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.perf_counter(), log)
+    if procs:
+        bars = {n: tqdm(total=args.steps, desc=f"train {n:<10}", position=i, unit="step")
+                for i, n in enumerate(procs)}
+        while procs:
+            time.sleep(2.0)
+            for name in list(procs):
+                proc, t0, log = procs[name]
+                bar = bars[name]
+                bar.n = _last_step(runs / name)
+                bar.refresh()
+                if proc.poll() is None:
+                    continue
+                log.close()
+                if proc.returncode != 0:
+                    tail = (runs / name / "demo_train.log").read_text()[-2000:]
+                    raise RuntimeError(f"training {name} failed (exit {proc.returncode}); log tail:\n{tail}")
+                timings[name] = time.perf_counter() - t0
+                (runs / name / "demo_train_time.json").write_text(json.dumps({"seconds": timings[name]}))
+                bar.n = args.steps
+                bar.close()
+                del procs[name]
+    return timings
+
+
+def _last_step(run_dir: Path) -> int:
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return 0
+    lines = path.read_text().strip().splitlines()
+    try:
+        return int(json.loads(lines[-1]).get("step", 0)) if lines else 0
+    except (ValueError, json.JSONDecodeError):
+        return 0
+
+
+def _read_json(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+# ----------------------------------------------------------------------------------------------
+def evaluate_all(out: Path, args: argparse.Namespace) -> dict[str, dict]:
+    from .eval import compare
+    from .eval.policies import HandoverPolicy
+    from .policy import ContextVLAPolicy
+
+    ckpts = {name: out / "runs" / name / "final" for name in RUNS}
+    results: dict[str, dict] = {}
+    checks = {
+        "rollout": [str(ckpts[n]) for n in RUNS],
+        "handover": [(lambda env, n=n: HandoverPolicy(ContextVLAPolicy.from_pretrained(ckpts[n]).eval(), env,
+                                                      until_phase=HANDOVER_PHASE)) for n in RUNS],
+    }
+    for i, (check, policies) in enumerate(checks.items()):
+        eval_dir = out / "eval" / check
+        cached = eval_dir / "comparison.json"
+        if cached.is_file():
+            print(f"[3/4] {check}: reusing {cached}")
+        else:
+            print(f"[3/4] evaluating ({check}): {args.eval_episodes} episodes per policy, same seeds")
+            compare(policies, TASK, episodes=args.eval_episodes, seed=10_000 + args.seed, out_dir=eval_dir,
+                    names=list(RUNS), videos=1 if check == "rollout" else 0)
+        results[check] = _read_json(cached)
+    return results
+
+
+def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wall: float,
+              args: argparse.Namespace) -> str:
+    from .train.logging import plot_loss_curve
+
+    rows = []
+    for name in RUNS:
+        roll = _policy_summary(results["rollout"], name)
+        hand = _policy_summary(results["handover"], name)
+        rows.append({
+            "policy": name,
+            "success": roll["success"], "partial_success": roll["partial_success"],
+            "handover_success": hand["success"],
+            "latency_ms": roll.get("replan_latency_ms") or roll.get("latency_ms"),
+            "train_min": timings.get(name, float("nan")) / 60,
+        })
+    curves = _plot_curves(out, [out / "runs" / n for n in RUNS])
+    for n in RUNS:
+        plot_loss_curve(out / "runs" / n)
+    for n in RUNS:
+        for video in sorted((out / "eval" / "rollout").glob(f"{n}/videos/*.mp4"))[:1]:
+            shutil.copy(video, out / f"rollout_{n}.mp4")
+    for check in ("rollout", "handover"):
+        png = out / "eval" / check / "comparison.png"
+        if png.is_file():
+            shutil.copy(png, out / f"success_{check}.png")
+
+    def rate(r: dict) -> str:
+        lo, hi = r.get("ci95", [float("nan")] * 2)
+        return f"{r['k']}/{r['n']} ({100 * r['rate']:.0f}%, CI {100 * lo:.0f}-{100 * hi:.0f})"
+
+    lines = ["| policy | success (A->B->A) | partial (reached B) | handover success | ms per inference call | "
+             "train time |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lat = r["latency_ms"] or {}
+        lines.append(f"| {r['policy']} | {rate(r['success'])} | {rate(r['partial_success'])} | "
+                     f"{rate(r['handover_success'])} | {lat.get('median_ms', float('nan')):.1f} | "
+                     f"{r['train_min']:.1f} min |")
+    table = "\n".join(lines)
+    md = (f"# contextvla demo: {TASK}\n\n{table}\n\n{args.episodes} demonstrations, {args.steps} steps, batch "
+          f"{args.batch_size}, {args.eval_episodes} evaluation episodes per policy (seeds from "
+          f"{10_000 + args.seed}); total wall time {wall / 60:.1f} min.\n")
+    (out / "summary.md").write_text(md)
+    (out / "summary.json").write_text(json.dumps({"rows": rows, "wall_s": wall, "args": {
+        k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"},
+        "curves": str(curves) if curves else None}, indent=2) + "\n")
+    return table
+
+
+def _policy_summary(comparison: list[dict], name: str) -> dict:
+    for entry in comparison:
+        if entry.get("policy") == name:
+            return entry
+    raise KeyError(f"no results for policy {name!r} in the comparison (have {[e.get('policy') for e in comparison]})")
+
+
+def _plot_curves(out: Path, run_dirs: list[Path]) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for d in run_dirs:
+        path = d / "metrics.jsonl"
+        if not path.is_file():
+            continue
+        recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        recs = [r for r in recs if "loss" in r and "step" in r]
+        ax.plot([r["step"] for r in recs], [r["loss"] for r in recs], label=d.name)
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(f"training on {TASK}")
+    fig.tight_layout()
+    path = out / "training_curves.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+def quick(args: argparse.Namespace) -> int:
+    """The core API on the tiny preset: a few training steps on one synthetic batch, then a chunk."""
+    import torch
+    from tqdm import tqdm
+
     from . import ContextVLAConfig, ContextVLAPolicy
 
-    start = time.perf_counter()
     torch.manual_seed(args.seed)
-    cfg = ContextVLAConfig.from_preset(args.preset, normalization={"observation.state": "identity",
-                                                                   "action": "identity"})
+    cfg = ContextVLAConfig.from_preset("tiny", normalization={"observation.state": "identity", "action": "identity"})
     policy = ContextVLAPolicy(cfg)
-    n_params = sum(p.numel() for p in policy.parameters())
-    print(f"ContextVLA policy '{args.preset}': {n_params / 1e6:.2f}M parameters, mode={cfg.mode}, "
-          f"{cfg.num_frames} frames x {len(cfg.cameras)} views, context token at block {cfg.compress_layer} "
-          f"of {cfg.num_layers}")
-    batch = synthetic_batch(cfg, seed=args.seed)
-    policy.eval()
-    prefix = policy.encode(policy.prepare_observation(batch))
-    print("tokens per backbone block:", prefix.layer_lengths)
-    policy.train()
+    g = torch.Generator().manual_seed(args.seed)
+    b, (h, w) = 4, cfg.image_size
+    batch: dict[str, Any] = {f"observation.images.{c}": torch.rand(b, cfg.num_frames, 3, h, w, generator=g)
+                             for c in cfg.cameras}
+    batch["observation.state"] = torch.randn(b, cfg.state_dim, generator=g)
+    t = torch.linspace(0, 1, cfg.action_horizon)
+    batch["action"] = torch.sin(3 * t[None, :, None] + 6.28 * torch.rand(b, 1, cfg.action_dim, generator=g))
+    batch["task"] = ["pick up the cube"] * b
+    prefix = policy.eval().encode(policy.prepare_observation(batch))
+    print(f"tiny policy: {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M parameters; tokens per "
+          f"backbone block: {prefix.layer_lengths}")
     opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
     losses = []
-    bar = tqdm(range(args.steps), desc="training on one synthetic batch")
-    for _ in bar:
-        loss, metrics = policy(batch)
+    policy.train()
+    for _ in tqdm(range(50), desc="training on one synthetic batch"):
+        loss, m = policy(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(metrics["loss"])
-        bar.set_postfix(loss=f"{metrics['loss']:.3f}")
-    k = max(1, len(losses) // 10)
-    first, last = sum(losses[:k]) / k, sum(losses[-k:]) / k
-    print(f"loss: first {k} steps {first:.3f} -> last {k} steps {last:.3f}")
-    policy.eval()
-    chunk = policy.predict_action_chunk(batch)
-    print("predicted action chunk (sample 0, first 3 steps):")
-    print(chunk[0, :3].numpy().round(3))
-    args.out.mkdir(parents=True, exist_ok=True)
-    summary = {"preset": args.preset, "params": n_params, "steps": args.steps, "loss_first": first,
-               "loss_last": last, "tokens_per_block": prefix.layer_lengths,
-               "seconds": round(time.perf_counter() - start, 1)}
-    (args.out / "core_demo.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {args.out / 'core_demo.json'} ({summary['seconds']} s)")
+        losses.append(m["loss"])
+    print(f"loss: first 5 steps {sum(losses[:5]) / 5:.3f} -> last 5 steps {sum(losses[-5:]) / 5:.3f}")
+    print("action chunk (sample 0, first 3 steps):\n", policy.eval().predict_action_chunk(batch)[0, :3].numpy().round(3))
     return 0

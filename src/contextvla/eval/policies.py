@@ -83,6 +83,46 @@ class ExpertPolicy:
         return torch.from_numpy(a)
 
 
+class HandoverPolicy:
+    """The scripted expert drives until it enters phase ``until_phase`` (e.g. ``carry_to_b`` on
+    pnp-twice: the first grasp is done), then ``policy`` takes over for the rest of the episode.
+
+    The policy sees every frame from the start (its ``select_action`` runs every step and its
+    action is discarded while the expert drives), so its history is exactly what it would have
+    been; its action queue is cleared at the handover so it re-plans from the current state. This
+    isolates memory from manipulation: a memoryless policy handed the cube mid-transport cannot
+    know which plate it came from.
+    """
+
+    def __init__(self, policy: Any, env: Any, until_phase: str = "carry_to_b"):
+        self.policy = policy
+        self.expert = ExpertPolicy(env)
+        self.until_phase = until_phase
+        self.name = f"{getattr(policy, 'name', type(policy).__name__)}+handover"
+        self.config = getattr(policy, "config", None)
+        self.handed_over_at: int | None = None
+        self._step = 0
+
+    def reset(self) -> None:
+        self.expert.reset()
+        self.policy.reset()
+        self.handed_over_at = None
+        self._step = 0
+
+    def select_action(self, obs: Mapping[str, Any]) -> torch.Tensor:
+        step, self._step = self._step, self._step + 1
+        if self.handed_over_at is None:
+            expert_action = self.expert.select_action(obs)
+            if self.expert.expert.phase != self.until_phase:
+                self.policy.select_action(obs)  # keeps the policy's history as at deployment
+                return expert_action
+            self.handed_over_at = step
+            queue = getattr(self.policy, "_queue", None)
+            if queue is not None:
+                queue.clear()  # re-plan from this frame instead of finishing a stale chunk
+        return self.policy.select_action(obs)
+
+
 def image_features(images: torch.Tensor, size: int) -> torch.Tensor:
     """(N, C, H, W) float in [0, 1] -> (N, C * size * size): area-averaged thumbnails."""
     return F.adaptive_avg_pool2d(images.float(), (size, size)).flatten(1)

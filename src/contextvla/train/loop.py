@@ -43,6 +43,7 @@ from .setup import (
     NonFiniteLossError,
     TrainError,
     apply_freeze,
+    adopt_dataset_conventions,
     build_dataset,
     count_parameters,
     fsdp_units_present,
@@ -149,6 +150,7 @@ class Trainer:
                 stats = getattr(self._dataset_arg, "stats", None)
         else:
             self.dataset, stats = build_dataset(cfg, self.policy_config, self._stats_arg)
+        self.policy_config = adopt_dataset_conventions(self.policy_config, self.dataset)
         if resume_from is not None and (resume_from / "stats.json").is_file():
             saved = json.loads((resume_from / "stats.json").read_text())  # the stats the run trained with
             if stats is not None and not _same_stats(stats, saved) and self.is_main:

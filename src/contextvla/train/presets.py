@@ -92,6 +92,25 @@ def _cpu_small() -> dict[str, Any]:
     )
 
 
+def _cpu_demo() -> dict[str, Any]:
+    # The quickstart: the ~0.7M-parameter `demo` policy, one CPU thread per run so that two runs
+    # (ContextVLA and single-frame) train side by side on 2 cores.
+    return dict(
+        policy_preset="demo",
+        steps=3000,
+        batch_size=32,
+        grad_clip_norm=1.0,
+        precision="fp32",
+        device="cpu",
+        num_threads=1,
+        optimizer=dict(name="adamw", lr=1e-3, betas=[0.9, 0.95], weight_decay=1e-4),
+        scheduler=dict(name="cosine", warmup_steps=200, min_lr_ratio=0.05),
+        checkpoint=dict(every=1000, keep_last=1),
+        logging=dict(every=25),
+        dataset=dict(num_workers=1),
+    )
+
+
 def _tiny() -> dict[str, Any]:
     # Seconds on a CPU: for tests and smoke runs.
     return dict(
@@ -116,6 +135,7 @@ TRAIN_PRESETS = {
     "groot": _groot,
     "groot-real": _real(_groot),
     "cpu-small": _cpu_small,
+    "cpu-demo": _cpu_demo,
     "tiny": _tiny,
 }
 

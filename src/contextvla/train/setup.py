@@ -141,6 +141,22 @@ def build_dataset(cfg: TrainConfig, policy_config: Any, stats_override: dict | N
     return ds, stats
 
 
+def adopt_dataset_conventions(policy_config: Any, dataset: Any) -> Any:
+    """The policy config with the dataset's declared conventions (image orientation, gripper sign,
+    action space, fps) filled in where the policy declares none, so the checkpoint carries them and
+    evaluation / serving can check them. Conflicts were already refused by ``check_compatible``."""
+    meta = getattr(dataset, "meta", None)
+    if meta is None:
+        return policy_config
+    declared = dict(getattr(meta, "conventions", {}) or {})
+    if getattr(meta, "fps", None) is not None:
+        declared.setdefault("fps", meta.fps)
+    current = policy_config.conventions
+    fill = {k: declared[k] for k in ("image_orientation", "gripper", "action_space", "fps")
+            if getattr(current, k) is None and declared.get(k) is not None}
+    return policy_config.replace(conventions=fill) if fill else policy_config
+
+
 # ----------------------------------------------------------------------------------------------
 # freezing, optimizer, schedule
 # ----------------------------------------------------------------------------------------------
