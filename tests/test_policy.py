@@ -24,11 +24,12 @@ def test_config_json_round_trip_and_presets(tmp_path):
 
 
 def test_tiny_policy_overfits_one_batch(tiny_config):
+    cfg = tiny_config.replace(num_frames=2)  # the context path is exercised; two frames keep it quick
     torch.manual_seed(0)
-    policy = ContextVLAPolicy(tiny_config)
-    batch = random_batch(tiny_config, batch_size=2)
+    policy = ContextVLAPolicy(cfg)
+    batch = random_batch(cfg, batch_size=2)
     g = torch.Generator().manual_seed(5)
-    eval_noise = torch.randn(16, 2, tiny_config.action_horizon, tiny_config.max_action_dim, generator=g)
+    eval_noise = torch.randn(16, 2, cfg.action_horizon, cfg.max_action_dim, generator=g)
     eval_t = torch.rand(16, 2, generator=g) * 0.98 + 0.01
 
     def eval_loss():

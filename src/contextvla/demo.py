@@ -139,15 +139,13 @@ def _read_json(path: Path) -> Any:
 # ----------------------------------------------------------------------------------------------
 def evaluate_all(out: Path, args: argparse.Namespace) -> dict[str, dict]:
     from .eval import compare
-    from .eval.policies import HandoverPolicy
-    from .policy import ContextVLAPolicy
+    from .eval.policies import HandoverFactory
 
     ckpts = {name: out / "runs" / name / "final" for name in RUNS}
     results: dict[str, dict] = {}
     checks = {
         "rollout": [str(ckpts[n]) for n in RUNS],
-        "handover": [(lambda env, n=n: HandoverPolicy(ContextVLAPolicy.from_pretrained(ckpts[n]).eval(), env,
-                                                      until_phase=HANDOVER_PHASE)) for n in RUNS],
+        "handover": [HandoverFactory(ckpts[n], until_phase=HANDOVER_PHASE) for n in RUNS],
     }
     for i, (check, policies) in enumerate(checks.items()):
         eval_dir = out / "eval" / check
@@ -157,7 +155,7 @@ def evaluate_all(out: Path, args: argparse.Namespace) -> dict[str, dict]:
         else:
             print(f"[3/4] evaluating ({check}): {args.eval_episodes} episodes per policy, same seeds")
             compare(policies, TASK, episodes=args.eval_episodes, seed=10_000 + args.seed, out_dir=eval_dir,
-                    names=list(RUNS), videos=1 if check == "rollout" else 0)
+                    names=list(RUNS), videos=1 if check == "rollout" else 0, workers=2, progress=True)
         results[check] = _read_json(cached)
     return results
 

@@ -123,6 +123,20 @@ class HandoverPolicy:
         return self.policy.select_action(obs)
 
 
+class HandoverFactory:
+    """A picklable ``(env) -> HandoverPolicy`` for a checkpoint (for ``evaluate(..., workers > 1)``)."""
+
+    def __init__(self, checkpoint: str | Path, until_phase: str = "carry_to_b"):
+        self.checkpoint = str(checkpoint)
+        self.until_phase = until_phase
+
+    def __call__(self, env: Any) -> HandoverPolicy:
+        from contextvla.policy import ContextVLAPolicy
+
+        policy = ContextVLAPolicy.from_pretrained(self.checkpoint).eval()
+        return HandoverPolicy(policy, env, until_phase=self.until_phase)
+
+
 def image_features(images: torch.Tensor, size: int) -> torch.Tensor:
     """(N, C, H, W) float in [0, 1] -> (N, C * size * size): area-averaged thumbnails."""
     return F.adaptive_avg_pool2d(images.float(), (size, size)).flatten(1)

@@ -58,7 +58,10 @@ _ATEXIT_REGISTERED = False
 
 def _close_live_envs() -> None:
     for env in list(_LIVE_ENVS):
-        env.close()
+        try:
+            env.close()
+        except Exception:  # at interpreter exit the EGL display may already be gone: nothing left to free
+            pass
 
 
 def _register_cleanup() -> None:
