@@ -132,3 +132,23 @@ def test_dataset_conventions_travel_into_the_checkpoint(tmp_path):
     conv = ContextVLAPolicy.from_pretrained(result.final_dir).config.conventions
     assert (conv.image_orientation, conv.gripper, conv.action_space, conv.fps) == ("upright", "+1=close",
                                                                                     "ee_pos_abs", 20)
+
+
+def test_fine_tune_from_a_pi0_checkpoint(dataset, tmp_path):
+    """init_from="pi0:<dir>": released pi0 weights (LeRobot layout) in contextvla mode, on our dataset."""
+    from safetensors.torch import load_file
+    from test_pretrained import write_pi0
+
+    write_pi0(tmp_path / "pi0", seed=3)
+    cfg = load_config(preset="tiny", overrides=[
+        f"dataset.path={dataset}", f"output_dir={tmp_path / 'run'}", "batch_size=2", "steps=1",
+        f"init_from=pi0:{tmp_path / 'pi0'}", "policy.mode=contextvla", "optimizer.lr=0", "scheduler.warmup_steps=0",
+        "logging.progress_bar=false"])
+    result = Trainer(cfg).train()
+    tuned = ContextVLAPolicy.from_pretrained(result.final_dir)
+    raw = load_file(str(tmp_path / "pi0" / "model.safetensors"))
+    assert tuned.config.mode == "contextvla"
+    torch.testing.assert_close(tuned.head.state_proj.weight, raw["model.state_proj.weight"].float())
+    # the fine-tuning dataset's statistics normalize the policy, not the checkpoint's
+    assert tuned.normalizer.stats["action"]["mean"] == pytest.approx(
+        json.loads((dataset / "meta" / "stats.json").read_text())["action"]["mean"], rel=1e-5)

@@ -44,6 +44,8 @@ from .setup import (
     TrainError,
     apply_freeze,
     adopt_dataset_conventions,
+    load_pretrained_spec,
+    pretrained_spec,
     build_dataset,
     count_parameters,
     fsdp_units_present,
@@ -143,7 +145,16 @@ class Trainer:
         acc.wait_for_everyone()
 
         # --- policy config, data, stats ----------------------------------------------------
-        self.policy_config = cfg.policy_config()
+        pretrained = None  # a policy built from released weights (init_from="pi0:..." / "paligemma:...")
+        if resume_from is not None and (resume_from / "config.json").is_file():
+            from ..config import ContextVLAConfig
+
+            self.policy_config = ContextVLAConfig.from_json(resume_from / "config.json")  # what the run trained
+        elif cfg.init_from and pretrained_spec(cfg.init_from) is not None:
+            pretrained = load_pretrained_spec(cfg.init_from, cfg)
+            self.policy_config = pretrained.config
+        else:
+            self.policy_config = cfg.policy_config()
         if self._dataset_arg is not None:
             self.dataset, stats = self._dataset_arg, self._stats_arg
             if stats is None:
@@ -172,10 +183,17 @@ class Trainer:
 
         torch.manual_seed(mix_seed(cfg.seed, 0x1417))  # same initialization on every rank
         try:
-            policy = ContextVLAPolicy(self.policy_config, stats, load_backbone_weights=not (cfg.init_from or resume_from))
+            if pretrained is not None:
+                policy = pretrained
+                policy.config = self.policy_config  # the same config plus the dataset's conventions (metadata)
+                if stats:
+                    policy.set_stats(stats)  # normalize with the fine-tuning dataset's statistics
+            else:
+                policy = ContextVLAPolicy(self.policy_config, stats,
+                                          load_backbone_weights=not (cfg.init_from or resume_from))
         except ValueError as e:
             raise TrainError(f"cannot build the policy: {e}") from e
-        if cfg.init_from and resume_from is None:
+        if cfg.init_from and resume_from is None and pretrained is None:
             try:
                 ckpt_io.load_weights(policy, Path(cfg.init_from))
             except (OSError, RuntimeError) as e:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import math
 import re
 import warnings
@@ -139,6 +141,31 @@ def build_dataset(cfg: TrainConfig, policy_config: Any, stats_override: dict | N
     except (ValueError, FileNotFoundError, DatasetFormatError) as e:
         raise TrainError(str(e)) from e
     return ds, stats
+
+
+PRETRAINED_PREFIXES = ("pi0:", "paligemma:")
+
+
+def pretrained_spec(init_from: str) -> tuple[str, str] | None:
+    """``"pi0:lerobot/pi0_base"`` -> ("pi0", "lerobot/pi0_base"); None for a contextvla checkpoint dir."""
+    for prefix in PRETRAINED_PREFIXES:
+        if init_from.startswith(prefix):
+            return prefix[:-1], init_from[len(prefix):]
+    return None
+
+
+def load_pretrained_spec(init_from: str, cfg: TrainConfig):
+    """A policy with released weights (fp32 for training; bf16 autocast comes from ``precision``):
+    ``pi0:<dir or repo id>`` (LeRobot / openpi pi0) or ``paligemma:<dir or repo id>`` (backbone only).
+    The train config's ``policy`` overrides apply (mode, num_frames, cameras, dims, ...)."""
+    from ..pretrained import load_paligemma, load_pi0
+
+    kind, source = pretrained_spec(init_from)  # type: ignore[misc]
+    loader = load_pi0 if kind == "pi0" else load_paligemma
+    try:
+        return loader(source, dtype="float32", preset=cfg.policy_preset, **copy.deepcopy(cfg.policy))
+    except (OSError, ValueError) as e:
+        raise TrainError(f"init_from={init_from!r}: {e}") from e
 
 
 def adopt_dataset_conventions(policy_config: Any, dataset: Any) -> Any:
