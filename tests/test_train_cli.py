@@ -152,3 +152,28 @@ def test_fine_tune_from_a_pi0_checkpoint(dataset, tmp_path):
     # the fine-tuning dataset's statistics normalize the policy, not the checkpoint's
     assert tuned.normalizer.stats["action"]["mean"] == pytest.approx(
         json.loads((dataset / "meta" / "stats.json").read_text())["action"]["mean"], rel=1e-5)
+
+
+@pytest.mark.parametrize("head", ["flow", "fast", "dit"])
+def test_every_head_trains_through_the_same_switch(dataset, tmp_path, head):
+    """`policy.action_head=flow|fast|dit` on the same dataset and trainer; the result reloads and predicts."""
+    from test_heads_fast import smooth_chunks
+
+    from contextvla.tokenizers import FASTTokenizer
+
+    extra = []
+    if head == "fast":
+        FASTTokenizer.fit(smooth_chunks(400), vocab_size=256, scale=10.0).save(tmp_path / "fast")
+        extra = [f"policy.fast_tokenizer={tmp_path / 'fast'}", "policy.max_text_len=64"]
+    cfg = load_config(preset="tiny", overrides=[
+        f"dataset.path={dataset}", f"output_dir={tmp_path / 'run'}", "batch_size=2", "steps=3",
+        f"policy.action_head={head}", "logging.progress_bar=false", *extra])
+    result = Trainer(cfg).train()
+    assert result.step == 3 and result.loss is not None and result.loss == result.loss  # finite
+    policy = ContextVLAPolicy.from_pretrained(result.final_dir).eval()
+    assert policy.config.action_head == head
+    from contextvla.data import MultiFrameDataset
+
+    sample = MultiFrameDataset.for_policy(dataset, policy.config)[0]
+    batch = {k: (v[None] if torch.is_tensor(v) else [v]) for k, v in sample.items()}
+    assert policy.predict_action_chunk(batch).shape == (1, policy.config.action_horizon, policy.config.action_dim)
