@@ -34,6 +34,15 @@ def test_latency_bench_writes_json_and_png(tmp_path, capsys):
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_latency_covers_the_fast_and_dit_heads():
+    res = latency.run_latency("tiny", frames=2, reps=1, warmup=0, heads=("fast", "dit"), log=None,
+                              overrides={"fast_max_decode_len": 8})
+    for head in ("fast", "dit"):
+        rows = res["heads"][head]["rows"]
+        assert set(rows) == {"single", "full", "contextvla", "contextvla+cache"}, head
+        assert rows["contextvla+cache"]["max_abs_diff_vs_uncached"] <= 1e-5, head
+
+
 def test_latency_unknown_head_is_reported_not_fatal():
     res = latency.run_latency("tiny", frames=2, reps=1, warmup=0, heads=("nope",), log=None)
     assert "error" in res["heads"]["nope"]

@@ -55,8 +55,30 @@ def bench_config(preset: str, *, mode: str = "contextvla", frames: int = 8, view
                               normalization={"observation.state": "identity", "action": "identity"})
     if compress_layer is not None:
         kw["compress_layer"] = compress_layer
+    if head == "fast" and "fast_tokenizer" not in overrides:
+        kw["fast_tokenizer"] = synthetic_fast_tokenizer(base.action_horizon, base.action_dim)
+        kw["max_text_len"] = max(base.max_text_len, 160)  # "Task: ..., State: <ints>;" is longer
     kw.update(overrides)
     return ContextVLAConfig.from_preset(preset, **kw)
+
+
+def synthetic_fast_tokenizer(horizon: int, dim: int, vocab_size: int = 256, seed: int = 0) -> str:
+    """A FAST tokenizer fitted on smooth synthetic chunks (random-weight latency benchmarks only:
+    with random weights greedy decoding usually runs to ``fast_max_decode_len``, so the FAST rows
+    measure the worst-case decode length). Returns its directory (a temporary one)."""
+    import tempfile
+
+    import numpy as np
+
+    from ..tokenizers import FASTTokenizer
+
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, horizon)[None, :, None]
+    a, b, c = (rng.uniform(-s, s, (512, 1, dim)) for s in (0.8, 0.5, 0.3))
+    chunks = np.clip(a + b * t + c * np.cos(np.pi * t), -1.0, 1.0)
+    out = tempfile.mkdtemp(prefix="contextvla-bench-fast-")
+    FASTTokenizer.fit(chunks, vocab_size=vocab_size, scale=10.0).save(out)
+    return out
 
 
 def build_policy(cfg: ContextVLAConfig, device: str = "cpu", dtype: str = "float32", seed: int = 0):
