@@ -144,10 +144,11 @@ def test_greedy_decode_shapes_and_explicit_fallbacks(fast_dir):
     good = policy.predict_action_chunk(batch)
     assert policy.head.last_decode["ok"].all() and not torch.equal(good, torch.zeros_like(good))
     policy.head.cfg = cfg
-    held = policy.predict_action_chunk(batch)
+    executed = good[:, cfg.n_action_steps - 1]  # the last action executed from the good chunk
+    held = policy.predict_action_chunk(batch, hold_action=executed)
     assert not policy.head.last_decode["ok"].any()
-    torch.testing.assert_close(held, good[:, cfg.n_action_steps - 1: cfg.n_action_steps].expand_as(held))
-    policy.reset()
+    torch.testing.assert_close(held, executed[:, None].expand_as(held), atol=1e-5, rtol=1e-5)
+    # the head keeps no episode state: without a hold action it falls back to zeros again
     assert torch.equal(policy.predict_action_chunk(batch), torch.zeros_like(out))
     policy.head.cfg = cfg.replace(fast_decode_fallback="raise")
     with pytest.raises(FASTDecodeError, match="no end marker"):
@@ -228,3 +229,24 @@ def test_save_load_round_trip_is_exact(tmp_path, fast_dir, head):
     out = signature(loaded, batch)
     assert all(torch.equal(x, y) for x, y in zip(out, ref))
     assert not torch.equal(ref[-1], torch.zeros_like(ref[-1]))
+
+
+def test_hold_fallback_is_per_deployment_not_shared(fast_dir):
+    """Two robots on one FAST policy: each holds its own last executed action (the head keeps no episode state)."""
+    from contextvla.inference import StreamingPolicy
+
+    cfg = config("fast", fast_dir, n_action_steps=2)
+    policy = make(cfg)
+    frames = random_batch(cfg, batch_size=1)
+    obs = {f"observation.images.{c}": frames[f"observation.images.{c}"][:, -1] for c in cfg.cameras}
+    obs.update({"observation.state": frames["observation.state"], "task": frames["task"]})
+    robots = [StreamingPolicy(policy), StreamingPolicy(policy)]
+    policy.head.cfg = cfg.replace(fast_constrained_decoding=True)
+    first = robots[0].select_action(obs)  # robot 0 executes a decoded action
+    policy.head.cfg = cfg  # from now on decoding fails (untrained model)
+    robots[0].select_action(obs)
+    held0 = robots[0].select_action(obs)  # new chunk: decoding fails -> holds robot 0's last action
+    held1 = robots[1].select_action(obs)  # robot 1 executed nothing yet -> zeros, not robot 0's action
+    assert not torch.equal(first, torch.zeros_like(first))
+    assert torch.equal(held1, torch.zeros_like(held1))
+    assert not torch.equal(held0, torch.zeros_like(held0))

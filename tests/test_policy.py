@@ -128,7 +128,7 @@ def test_select_action_history_stride_and_queue(tiny_config):
     calls = []
     original = policy.predict_action_chunk
 
-    def spy(batch, noise=None):
+    def spy(batch, noise=None, hold_action=None):
         calls.append({k: (v.clone() if torch.is_tensor(v) else v) for k, v in batch.items()})
         return original(batch, noise=fixed_noise(cfg, 1))
 

@@ -51,6 +51,7 @@ class ContextVLAPolicy(nn.Module):
         self.gradient_checkpointing = False
         self._history = FrameHistory(config.input_frames, config.frame_stride)
         self._queue: deque[torch.Tensor] = deque()
+        self._last_action: torch.Tensor | None = None  # what a "hold" decode fallback repeats
 
     # ------------------------------------------------------------------------------------------
     # input handling
@@ -167,15 +168,22 @@ class ContextVLAPolicy(nn.Module):
         return loss, {"loss": float(loss.detach())}
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, H, action_dim) un-normalized actions. The same ``noise`` (B, H, max_action_dim) gives the same actions."""
+    def predict_action_chunk(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None,
+                             hold_action: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, H, action_dim) un-normalized actions. The same ``noise`` (B, H, max_action_dim) gives the same actions.
+
+        ``hold_action`` (B, action_dim): the last executed action, which a head with a "hold" fallback
+        (FAST) repeats when decoding fails; ``select_action`` passes it itself."""
         obs = self.prepare_observation(batch)
-        return self.decode(self.encode(obs), obs["state"], noise, **obs["head_inputs"])
+        return self.decode(self.encode(obs), obs["state"], noise, hold_action=hold_action, **obs["head_inputs"])
 
     def decode(self, prefix: context.Prefix, state: torch.Tensor, noise: torch.Tensor | None = None,
-               **head_inputs: Any) -> torch.Tensor:
+               hold_action: torch.Tensor | None = None, **head_inputs: Any) -> torch.Tensor:
         """Head output for a computed prefix, un-normalized to (B, H, action_dim).
         ``head_inputs``: the head's ``batch_keys`` entries (e.g. the DiT's ``embodiment_id``)."""
+        if hold_action is not None and getattr(self.head, "uses_hold", False):
+            hold = torch.as_tensor(hold_action, dtype=torch.float32, device=state.device)
+            head_inputs["hold"] = self.normalizer.normalize(ACTION_KEY, hold)
         x = self.head.predict(self.backbone, prefix, state, noise, **head_inputs)
         return self.normalizer.unnormalize(ACTION_KEY, x[..., : self.config.action_dim])
 
@@ -185,8 +193,7 @@ class ContextVLAPolicy(nn.Module):
     def reset(self) -> None:
         self._history.reset()
         self._queue.clear()
-        if hasattr(self.head, "reset"):
-            self.head.reset()
+        self._last_action = None
 
     def push_observation(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """Add one control step's frames to the history; returns the current multi-frame batch."""
@@ -213,9 +220,10 @@ class ContextVLAPolicy(nn.Module):
         """One control step: push the frame, return the next action (B, action_dim)."""
         batch = self.push_observation(obs)
         if not self._queue:
-            chunk = self.predict_action_chunk(batch, noise=noise)
+            chunk = self.predict_action_chunk(batch, noise=noise, hold_action=self._last_action)
             self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
-        return self._queue.popleft()
+        self._last_action = self._queue.popleft()
+        return self._last_action
 
     # ------------------------------------------------------------------------------------------
     # persistence

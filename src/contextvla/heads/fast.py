@@ -100,7 +100,6 @@ class FASTHead(nn.Module):
         # coefficients each FAST token stands for (constrained decoding)
         lengths = [len(c) for c in self.fast._id_codes]
         self.register_buffer("_code_len", torch.tensor(lengths, dtype=torch.long), persistent=False)
-        self._held: np.ndarray | None = None  # (B, action_dim) last executed normalized action per row
         self.last_decode: dict[str, Any] | None = None
         self.decode_stats = {"chunks": 0, "failed": 0, "clipped": 0}
 
@@ -140,10 +139,6 @@ class FASTHead(nn.Module):
     def save_assets(self, directory) -> None:
         """The FAST tokenizer travels with the checkpoint (``<ckpt>/fast_tokenizer``)."""
         self.fast.save(Path(directory) / TOKENIZER_DIR)
-
-    def reset(self) -> None:
-        """New episode: nothing to hold."""
-        self._held = None
 
     # ------------------------------------------------------------------------------------------
     # text
@@ -290,9 +285,16 @@ class FASTHead(nn.Module):
             reasons.append(reason)
         return chunks, ok, reasons
 
+    uses_hold = True  # the policy passes ``hold`` (the last executed action) for the "hold" fallback
+
     @torch.no_grad()
-    def predict(self, backbone, prefix: Prefix, state: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Normalized actions (B, H, max_action_dim) by greedy decoding (``noise`` is unused)."""
+    def predict(self, backbone, prefix: Prefix, state: torch.Tensor, noise: torch.Tensor | None = None,
+                hold: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized actions (B, H, max_action_dim) by greedy decoding (``noise`` is unused).
+
+        ``hold``: (B, action_dim) normalized action a row repeats when its decoding fails and the
+        fallback is "hold" (the deployment wrappers pass the last executed action; the head keeps no
+        episode state, so several robots can share one policy)."""
         tokens, _ = self.generate(backbone, prefix)
         chunks, ok, reasons = self.tokens_to_chunks(tokens.cpu())
         b = chunks.shape[0]
@@ -302,7 +304,7 @@ class FASTHead(nn.Module):
             detail = "; ".join(f"row {i}: {reasons[i]}" for i in failed[:4])
             if mode == "raise":
                 raise FASTDecodeError(f"FAST decoding failed for {len(failed)}/{b} rows: {detail}", "decode_failed")
-            held = self._held if self._held is not None and self._held.shape[0] == b else None
+            held = hold.detach().float().cpu().numpy()[:, : self.cfg.action_dim] if hold is not None else None
             for i in failed:
                 if mode == "hold" and held is not None:
                     chunks[i] = held[i][None]
@@ -311,8 +313,6 @@ class FASTHead(nn.Module):
                         reasons[i] = f"{reasons[i]} (nothing to hold yet: zeros)"
                     chunks[i] = 0.0
             log.warning("FAST decoding failed for %d/%d rows, fallback %r: %s", len(failed), b, mode, detail)
-        if mode == "hold":
-            self._held = chunks[:, self.cfg.n_action_steps - 1].copy()
         self.decode_stats["chunks"] += b
         self.decode_stats["failed"] += len(failed)
         self.last_decode = {"ok": torch.from_numpy(ok), "reasons": reasons, "tokens": tokens.cpu(), "fallback": mode}

@@ -93,6 +93,7 @@ class StreamingPolicy:
         self._history = FrameHistory(self.config.num_frames, self.config.frame_stride)
         self._by_step: dict[int, _Frame] = {}  # the frames a future window may still need
         self._queue: deque[torch.Tensor] = deque()
+        self._last_action: torch.Tensor | None = None  # what a "hold" decode fallback (FAST) repeats
         self._prepared: _Prepared | None = None
         self._last_job: Future | None = None
         self._next_call = 0
@@ -119,6 +120,7 @@ class StreamingPolicy:
         self._history.reset()
         self._by_step.clear()
         self._queue.clear()
+        self._last_action = None
         self._prepared = None
         self._next_call = 0
         self._batch_size = None
@@ -131,7 +133,7 @@ class StreamingPolicy:
         """One control step: push the frame; when the queue is empty, run the policy and refill it."""
         if self._queue:
             frame = self._push(obs)
-            action = self._queue.popleft()
+            action = self._last_action = self._queue.popleft()
             self._after_push(frame)
             return action
         t0 = _now()
@@ -141,7 +143,8 @@ class StreamingPolicy:
         self._queue.extend(chunk[:, :n].transpose(0, 1))
         self._next_call = frame.step + n
         self._maybe_prepare()
-        return self._queue.popleft()
+        self._last_action = self._queue.popleft()
+        return self._last_action
 
     @torch.no_grad()
     def predict_chunk(self, obs: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
@@ -154,6 +157,8 @@ class StreamingPolicy:
         frame = self._push(obs)
         chunk = self._infer(obs, frame, noise, t0)
         self._next_call = frame.step + self.next_call_in
+        # the client executes the chunk's first `next_call_in` actions before it asks again
+        self._last_action = chunk[:, min(self.next_call_in, chunk.shape[1]) - 1]
         self._maybe_prepare()
         return chunk
 
@@ -275,7 +280,7 @@ class StreamingPolicy:
             frame.pixels = None
         prefix = context.encode_current(bb, cfg, past, frame.tokens, bb.embed_text(ids), valid)
         head_inputs = {k: obs[k] for k in getattr(policy.head, "batch_keys", ()) if k in obs}  # e.g. DiT's embodiment_id
-        chunk = policy.decode(prefix, state, noise, **head_inputs)
+        chunk = policy.decode(prefix, state, noise, hold_action=self._last_action, **head_inputs)
         if chunk.is_cuda:
             torch.cuda.current_stream(chunk.device).synchronize()
         with self._lock:
