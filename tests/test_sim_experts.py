@@ -161,3 +161,24 @@ def test_clench_half_open_is_ambiguous():
         assert _mad(rc[0], ro[0], cam) < 1.0, cam
     assert rc[1][3] - ro[1][3] > 0.3  # +1 = close: the closing command is clearly larger
     env.close()
+
+
+def test_clench_counts_cycles_only_while_the_arm_stays_put():
+    import numpy as np
+
+    from contextvla.sim import make_env
+
+    env = make_env("clench")
+    results = {}
+    for name in ("cycle_in_place", "random"):
+        env.reset(seed=3)
+        for t in range(env.max_episode_steps):
+            if name == "random":
+                a = env.action_space.sample()
+            else:
+                a = np.array([*env.ee_pos, 1.0 if (t // 8) % 2 == 0 else -1.0], np.float32)
+            _, _, _, _, info = env.step(a)
+        results[name] = info
+    assert results["cycle_in_place"]["success"] and not results["cycle_in_place"]["arm_moved"]
+    assert results["random"]["arm_moved"] and not results["random"]["success"]
+    env.close()

@@ -13,7 +13,10 @@ from those while opening, and give the direction away).
 ``reset(options=...)`` keys: ``gripper_start`` (xyz), ``start_opening`` (fraction in [0, 1]).
 
 A *cycle* is counted each time the measured finger opening, having dropped below 20 % of the
-maximum (closed), rises back above 80 % (open). Signals: ``partial_success`` = 1 cycle;
+maximum (closed), rises back above 80 % (open), while the hand stays within ``ARM_TOLERANCE``
+(2 cm) of its start position: once the arm wanders off, no further cycle counts (flailing is not
+clenching: a random policy cycles the fingers too, but moves the arm). Signals:
+``partial_success`` = 1 cycle;
 ``success`` = at least 5 cycles within ``max_episode_steps`` (120 steps = 6 s; the expert's
 cycle takes 16 steps, 0.8 s). ``info["cycles"]`` holds the count.
 
@@ -39,6 +42,7 @@ START_HIGH = (0.12, 0.08, 0.14)
 CLOSED_BELOW = 0.2 * 2 * FINGER_MAX
 OPEN_ABOVE = 0.8 * 2 * FINGER_MAX
 SUCCESS_CYCLES = 5
+ARM_TOLERANCE = 0.02  # m: the hand must stay this close to its start position
 
 
 class ClenchEnv(SimEnv):
@@ -57,15 +61,20 @@ class ClenchEnv(SimEnv):
         self.set_gripper(params["gripper_start"], opening=params["start_opening"] * 2 * FINGER_MAX)
         self.cycles = 0
         self._was_closed = False
+        self._start = np.asarray(params["gripper_start"], float).copy()
+        self.arm_moved = False
         return params
 
     def evaluate(self) -> dict[str, Any]:
         opening = self.gripper_opening
-        if opening < CLOSED_BELOW:
+        self.arm_moved = self.arm_moved or float(np.linalg.norm(self.ee_pos - self._start)) > ARM_TOLERANCE
+        if self.arm_moved:
+            pass  # cycles stop counting
+        elif opening < CLOSED_BELOW:
             self._was_closed = True
         elif self._was_closed and opening > OPEN_ABOVE:
             self._was_closed = False
             self.cycles += 1
         self.partial_success = self.partial_success or self.cycles >= 1
         self.success = self.success or self.cycles >= SUCCESS_CYCLES
-        return {"cycles": self.cycles}
+        return {"cycles": self.cycles, "arm_moved": self.arm_moved}
