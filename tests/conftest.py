@@ -11,6 +11,13 @@ import torch
 torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def _one_thread_per_test():
+    """A test that changes torch's thread count (e.g. a benchmark run) does not leak it into the next."""
+    yield
+    torch.set_num_threads(1)
+
+
 @pytest.fixture
 def tiny_config():
     from contextvla import ContextVLAConfig

@@ -12,15 +12,6 @@ from contextvla import ContextVLAConfig, ContextVLAPolicy, context
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one intra-op thread is faster and does not spin against parallel test runs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def make(**overrides):
     cfg = ContextVLAConfig.from_preset("tiny", normalization=IDENTITY, action_head="dit", **overrides)
     torch.manual_seed(0)

@@ -12,15 +12,6 @@ from contextvla.tokenizers.fast import FASTDecodeError, FASTTokenizer
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one intra-op thread is faster and does not spin against parallel test runs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def smooth_chunks(n, horizon=8, dim=3, seed=0):
     """Random smooth normalized chunks: offset + ramp + half cosine per dimension, in [-1, 1]."""
     rng = np.random.default_rng(seed)

@@ -21,15 +21,6 @@ from helpers import random_batch
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny models: one intra-op thread is faster and does not spin against parallel test runs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def qcfg(**overrides):
     return ContextVLAConfig.from_preset("qwen_tiny", normalization=IDENTITY, **overrides)
 

@@ -13,14 +13,6 @@ from contextvla.train import Trainer, load_config, loader_vs_step
 from contextvla.train.checkpoint import list_checkpoints
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return write_synthetic_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=2, length=16,

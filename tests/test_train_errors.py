@@ -11,14 +11,6 @@ from contextvla.train import NonFiniteLossError, Trainer, TrainError, load_confi
 from contextvla.train.checkpoint import list_checkpoints
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")

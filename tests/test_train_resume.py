@@ -12,14 +12,6 @@ from contextvla.train.checkpoint import list_checkpoints, load_training_state
 from contextvla.train.loop import weights_digest
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     # matches the `tiny` policy preset: cameras front/wrist, 32 px, state 4, action 3
