@@ -24,7 +24,6 @@ from ..config import BackboneConfig
 
 def hf_config(cfg: BackboneConfig, image_size: int) -> HFPaliGemmaConfig:
     v, t = cfg.vision, cfg.text
-    num_image_tokens = (image_size // v.patch_size) ** 2
     return HFPaliGemmaConfig(
         vision_config=dict(
             model_type="siglip_vision_model",
