@@ -26,6 +26,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import abc
 import atexit
 import string
 import weakref
@@ -83,7 +84,7 @@ def _as_hw(image_size) -> tuple[int, int]:
     return (int(h), int(w))
 
 
-class SimEnv(gym.Env):
+class SimEnv(gym.Env, abc.ABC):
     """Base class: a scene with the gantry gripper, 2 cameras, ee-position actions.
 
     Subclasses set ``name``, ``task_description``, ``default_max_episode_steps`` and implement
@@ -151,16 +152,17 @@ class SimEnv(gym.Env):
         _LIVE_ENVS.add(self)
 
     # ------------------------------------------------------------------ subclass hooks
+    @abc.abstractmethod
     def build_scene(self, scene: Scene) -> None:
-        raise NotImplementedError
+        """Add the task's bodies, sites and cameras to ``scene``."""
 
+    @abc.abstractmethod
     def sample_episode(self, rng: np.random.Generator, options: dict) -> dict[str, Any]:
         """Place objects / the gripper (via ``set_free_pose`` / ``set_gripper``); return task params."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def evaluate(self) -> dict[str, Any]:
         """Called after every step: update ``self.success`` / ``self.partial_success``; return extras."""
-        raise NotImplementedError
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -20,6 +20,7 @@ Usage::
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Iterator
 
 import numpy as np
@@ -30,7 +31,7 @@ from .scene import PLATE_TOP
 OPEN, CLOSE = -1.0, 1.0
 
 
-class ScriptedExpert:
+class ScriptedExpert(abc.ABC):
     """Base class: subclasses implement :meth:`plan` (a generator of actions)."""
 
     speed = 0.009  # metres per control step (0.18 m/s) for the commanded target
@@ -54,8 +55,9 @@ class ScriptedExpert:
 
     __call__ = act
 
+    @abc.abstractmethod
     def plan(self) -> Iterator[np.ndarray]:
-        raise NotImplementedError
+        """The episode's actions, one per control step (a generator over the task's waypoints)."""
 
     # ------------------------------------------------------------------ primitives
     def _action(self) -> np.ndarray:
