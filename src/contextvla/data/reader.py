@@ -63,7 +63,7 @@ def _download(repo_id: str, revision: str | None, allow_patterns: Sequence[str] 
 def _read_parquet_dir(directory: Path, columns: Sequence[str] | None = None) -> pa.Table:
     paths = sorted(directory.glob("chunk-*/file-*.parquet"))
     if not paths:
-        raise FileNotFoundError(f"no parquet files in {directory} (expected chunk-XXX/file-XXX.parquet)")
+        raise FileNotFoundError(f"no parquet files in {directory} (expected chunk-NNN/file-NNN.parquet)")
     tables = [pq.read_table(p, columns=list(columns) if columns is not None else None, memory_map=True)
               for p in paths]
     return pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]

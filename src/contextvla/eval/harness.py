@@ -18,7 +18,7 @@ What one evaluation does (see docs/CONTRACTS.md for the env and policy interface
 - Reported: success and partial-success rates with 95% Wilson intervals, mean episode length,
   policy latency per ``select_action`` call (median / p90 over all calls, and over the calls that
   computed a new chunk when the policy exposes its action queue), wall time. Written to
-  ``out_dir``: ``results.json``, ``episodes.csv``, ``videos/episode_XXX_seedN.mp4`` for the
+  ``out_dir``: ``results.json``, ``episodes.csv``, ``videos/episode_NNN_seedS.mp4`` for the
   first ``videos`` episodes.
 - ``workers > 1`` runs episodes in that many spawned processes (the env and the policy must then
   be given as names/specs or picklable factories, each worker builds its own); results are

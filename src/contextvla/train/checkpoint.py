@@ -11,8 +11,8 @@ opens it as it is)::
     trainer_state.json                             step, loss, lr, data position (human readable)
     train_config.yaml                              the resolved run config
 
-Atomicity: everything is written into ``checkpoints/.tmp-step_XXXXXXXX``, flushed to disk, then the
-directory is renamed to ``step_XXXXXXXX``. A directory named ``step_*`` is therefore always
+Atomicity: everything is written into ``checkpoints/.tmp-step_NNNNNNNN``, flushed to disk, then the
+directory is renamed to ``step_NNNNNNNN``. A directory named ``step_*`` is therefore always
 complete; a crash leaves at most a ``.tmp-*`` directory, removed by the next run.
 """
 
