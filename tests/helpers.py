@@ -18,3 +18,19 @@ def random_batch(cfg, batch_size=2, seed=0, num_frames=None, with_actions=True):
 def fixed_noise(cfg, batch_size=2, seed=1):
     g = torch.Generator().manual_seed(seed)
     return torch.randn(batch_size, cfg.action_horizon, cfg.max_action_dim, generator=g)
+
+
+def with_changed_frame(batch, cfg, frame):
+    """A copy of ``batch`` whose frame ``frame`` (every camera) is replaced by fresh random pixels."""
+    out = dict(batch)
+    for cam in cfg.cameras:
+        key = f"observation.images.{cam}"
+        out[key] = batch[key].clone()
+        out[key][:, frame] = torch.rand_like(out[key][:, frame])
+    return out
+
+
+def smooth_chunks(n, horizon=8, dim=3, seed=0):
+    from contextvla.tokenizers.fast import smooth_action_chunks
+
+    return smooth_action_chunks(n, horizon, dim, seed)

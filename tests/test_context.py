@@ -6,7 +6,7 @@ import torch
 from contextvla import ContextVLAPolicy, context
 from contextvla.backbones import blocks
 
-from helpers import fixed_noise, random_batch
+from helpers import fixed_noise, random_batch, with_changed_frame
 
 
 def make(cfg, **overrides):
@@ -94,15 +94,6 @@ def test_compressed_sequence_length(tiny_config):
 
 def actions(policy, batch, seed=1):
     return policy.predict_action_chunk(batch, noise=fixed_noise(policy.config, len(batch["task"]), seed))
-
-
-def with_changed_frame(batch, cfg, frame):
-    out = dict(batch)
-    for cam in cfg.cameras:
-        key = f"observation.images.{cam}"
-        out[key] = batch[key].clone()
-        out[key][:, frame] = torch.rand_like(out[key][:, frame])
-    return out
 
 
 # ``drop`` is the paper's ablation: past frames are attended to in blocks < n and discarded at block n

@@ -3,21 +3,13 @@
 import numpy as np
 import pytest
 import torch
-from helpers import fixed_noise, random_batch
+from helpers import fixed_noise, random_batch, smooth_chunks, with_changed_frame
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context
 from contextvla.heads.fast import TOKENIZER_DIR, FASTHead, discretize_state
 from contextvla.tokenizers.fast import FASTDecodeError, FASTTokenizer
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
-
-
-def smooth_chunks(n, horizon=8, dim=3, seed=0):
-    """Random smooth normalized chunks: offset + ramp + half cosine per dimension, in [-1, 1]."""
-    rng = np.random.default_rng(seed)
-    t = np.linspace(0.0, 1.0, horizon)[None, :, None]
-    a, b, c = (rng.uniform(-s, s, (n, 1, dim)) for s in (0.8, 0.5, 0.3))
-    return np.clip(a + b * t + c * np.cos(np.pi * t), -1.0, 1.0)
 
 
 @pytest.fixture(scope="module")
@@ -169,15 +161,6 @@ def signature(policy, batch):
     if policy.config.action_head == "fast":
         return [teacher(policy, batch)[0], policy.predict_action_chunk(batch)]
     return [policy.predict_action_chunk(batch, noise=fixed_noise(policy.config, len(batch["task"])))]
-
-
-def with_changed_frame(batch, cfg, frame):
-    out = dict(batch)
-    for cam in cfg.cameras:
-        key = f"observation.images.{cam}"
-        out[key] = batch[key].clone()
-        out[key][:, frame] = torch.rand_like(out[key][:, frame])
-    return out
 
 
 @pytest.mark.parametrize("head", ["fast", "dit"])

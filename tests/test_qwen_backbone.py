@@ -3,7 +3,6 @@ model, the core's semantics on ``qwen_tiny`` with the pi0-FAST head, and the off
 
 import json
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file, save_model
@@ -16,7 +15,7 @@ from contextvla.backbones import qwen_checkpoint as qc
 from contextvla.backbones.qwen2_5_vl import Qwen25VLBackbone, hf_config
 from contextvla.tokenizers.fast import FASTTokenizer
 
-from helpers import random_batch
+from helpers import random_batch, smooth_chunks, with_changed_frame
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 
@@ -190,13 +189,6 @@ def test_full_mode_split_equals_one_library_pass():
 # ----------------------------------------------------------------------------------------------
 # the core's semantics on qwen_tiny with the pi0-FAST head
 # ----------------------------------------------------------------------------------------------
-def smooth_chunks(n, horizon=8, dim=3, seed=0):
-    rng = np.random.default_rng(seed)
-    t = np.linspace(0.0, 1.0, horizon)[None, :, None]
-    a, b, c = (rng.uniform(-s, s, (n, 1, dim)) for s in (0.8, 0.5, 0.3))
-    return np.clip(a + b * t + c * np.cos(np.pi * t), -1.0, 1.0)
-
-
 @pytest.fixture(scope="module")
 def fast_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("fast")
@@ -224,15 +216,6 @@ def teacher(policy, batch):
     return policy.head.teacher_logits(policy.backbone, prefix, ids), ids, prefix
 
 
-def changed(batch, cfg, frame):
-    out = dict(batch)
-    for cam in cfg.cameras:
-        key = f"observation.images.{cam}"
-        out[key] = batch[key].clone()
-        out[key][:, frame] = torch.rand_like(out[key][:, frame])
-    return out
-
-
 def test_qwen_fast_policy_causality_lengths_and_cached_decoding(fast_dir):
     policy = fast_policy(fast_dir)
     cfg = policy.config
@@ -240,7 +223,7 @@ def test_qwen_fast_policy_causality_lengths_and_cached_decoding(fast_dir):
     with torch.no_grad():
         # past hidden states at block n do not depend on the current frame or the text
         past = []
-        for b in (batch, changed(batch, cfg, -1), {**batch, "task": ["something else", "and more"]}):
+        for b in (batch, with_changed_frame(batch, cfg, -1), {**batch, "task": ["something else", "and more"]}):
             obs = policy.prepare_observation(b)
             emb = context.embed_frames(policy.backbone, obs["images"])
             past.append(context.encode_past(policy.backbone, cfg, emb[:, :-1], obs["frame_pad"][:, :-1]).hidden)
@@ -273,7 +256,7 @@ def test_qwen_mode_semantics_oldest_frame(fast_dir, mode, invariant):
     batch = batch_of(policy.config)
     with torch.no_grad():
         a = teacher(policy, batch)[0]
-        b = teacher(policy, changed(batch, policy.config, 0))[0]
+        b = teacher(policy, with_changed_frame(batch, policy.config, 0))[0]
     assert torch.equal(a, b) == invariant
 
 

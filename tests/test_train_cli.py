@@ -149,7 +149,7 @@ def test_fine_tune_from_a_pi0_checkpoint(dataset, tmp_path):
 @pytest.mark.parametrize("head", ["flow", "fast", "dit"])
 def test_every_head_trains_through_the_same_switch(dataset, tmp_path, head):
     """`policy.action_head=flow|fast|dit` on the same dataset and trainer; the result reloads and predicts."""
-    from test_heads_fast import smooth_chunks
+    from helpers import smooth_chunks
 
     from contextvla.tokenizers import FASTTokenizer
 

@@ -15,11 +15,11 @@ context module needs, as pure functions of their inputs:
 from __future__ import annotations
 
 import torch
-from torch import nn
 from transformers import PaliGemmaConfig as HFPaliGemmaConfig
 from transformers import PaliGemmaForConditionalGeneration
 
 from ..config import BackboneConfig
+from .base import VLMBackbone
 
 
 def hf_config(cfg: BackboneConfig, image_size: int) -> HFPaliGemmaConfig:
@@ -56,7 +56,7 @@ def hf_config(cfg: BackboneConfig, image_size: int) -> HFPaliGemmaConfig:
     )
 
 
-class PaliGemmaBackbone(nn.Module):
+class PaliGemmaBackbone(VLMBackbone):
     def __init__(self, cfg: BackboneConfig, image_size: int, load_pretrained: bool = True):
         super().__init__()
         self.cfg = cfg
@@ -80,41 +80,12 @@ class PaliGemmaBackbone(nn.Module):
                     )
 
     # --- parts ------------------------------------------------------------------------------
-    @property
-    def language_model(self) -> nn.Module:
-        return self.vlm.model.language_model
-
-    @property
-    def layers(self) -> nn.ModuleList:
-        return self.language_model.layers
-
-    @property
-    def num_layers(self) -> int:
-        return len(self.layers)
-
-    @property
-    def hidden_size(self) -> int:
-        return self.vlm.config.text_config.hidden_size
-
-    @property
-    def lm_head(self) -> nn.Module:
-        return self.vlm.lm_head
-
     # --- pure functions ---------------------------------------------------------------------
     def embed_images(self, pixels: torch.Tensor) -> torch.Tensor:
         """(N, 3, H, W) in [0, 1] -> (N, P, D)."""
         dtype = self.vlm.model.vision_tower.embeddings.patch_embedding.weight.dtype
         tokens = self.vlm.model.get_image_features((pixels * 2.0 - 1.0).to(dtype)).pooler_output
         return tokens.to(self.layers[0].self_attn.q_proj.weight.dtype)  # vision may stay fp32 under bf16
-
-    def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
-        return self.language_model.embed_tokens(ids)
-
-    def rotary(self, h: torch.Tensor, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.language_model.rotary_emb(h, positions)
-
-    def final_norm(self, h: torch.Tensor) -> torch.Tensor:
-        return self.language_model.norm(h)
 
     def visual_positions(self, batch: int, start: int, count: int, device: torch.device) -> torch.Tensor:
         """Positions of ``count`` consecutive visual tokens starting at slot ``start``: (B, count)."""

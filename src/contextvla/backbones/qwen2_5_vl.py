@@ -45,6 +45,7 @@ from transformers import Qwen2_5_VLConfig as HFQwen2_5_VLConfig
 from transformers import Qwen2_5_VLForConditionalGeneration
 
 from ..config import BackboneConfig
+from .base import VLMBackbone
 
 # Qwen2VLImageProcessor's defaults (OpenAI CLIP statistics).
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -108,7 +109,7 @@ def hf_config(cfg: BackboneConfig) -> HFQwen2_5_VLConfig:
     )
 
 
-class Qwen25VLBackbone(nn.Module):
+class Qwen25VLBackbone(VLMBackbone):
     """``vlm``: the wrapped ``Qwen2_5_VLForConditionalGeneration`` (parameter names ``backbone.vlm.*``)."""
 
     def __init__(self, cfg: BackboneConfig, image_size: int | tuple[int, int], load_pretrained: bool = True):
@@ -138,26 +139,6 @@ class Qwen25VLBackbone(nn.Module):
     def visual(self) -> nn.Module:
         return self.vlm.model.visual
 
-    @property
-    def language_model(self) -> nn.Module:
-        return self.vlm.model.language_model
-
-    @property
-    def layers(self) -> nn.ModuleList:
-        return self.language_model.layers
-
-    @property
-    def num_layers(self) -> int:
-        return len(self.layers)
-
-    @property
-    def hidden_size(self) -> int:
-        return self.vlm.config.text_config.hidden_size
-
-    @property
-    def lm_head(self) -> nn.Module:
-        return self.vlm.lm_head
-
     # --- images -----------------------------------------------------------------------------
     def patchify(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, 3, H, W) in [0, 1] -> Qwen's ``pixel_values`` (N*gh*gw, 3*tp*p*p) and ``image_grid_thw`` (N, 3).
@@ -185,9 +166,6 @@ class Qwen25VLBackbone(nn.Module):
         return tokens.reshape(pixels.shape[0], self.tokens_per_image, -1)
 
     # --- text and decoder -------------------------------------------------------------------
-    def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
-        return self.language_model.embed_tokens(ids)
-
     def rotary(self, h: torch.Tensor, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """positions (3, B, L) or (B, L) -> cos, sin (B, L, head_dim), mRoPE sections recomposed."""
         if positions.ndim == 2:
@@ -195,9 +173,6 @@ class Qwen25VLBackbone(nn.Module):
         if positions.ndim != 3 or positions.shape[0] != 3:
             raise ValueError(f"Qwen2.5-VL positions must be (3, B, L) or (B, L), got {tuple(positions.shape)}")
         return self.language_model.rotary_emb(h, positions)
-
-    def final_norm(self, h: torch.Tensor) -> torch.Tensor:
-        return self.language_model.norm(h)
 
     # --- positions (see the module docstring) -----------------------------------------------
     def visual_positions(self, batch: int, start: int, count: int, device: torch.device) -> torch.Tensor:

@@ -68,16 +68,10 @@ def synthetic_fast_tokenizer(horizon: int, dim: int, vocab_size: int = 256, seed
     measure the worst-case decode length). Returns its directory (a temporary one)."""
     import tempfile
 
-    import numpy as np
+    from ..tokenizers.fast import FASTTokenizer, smooth_action_chunks
 
-    from ..tokenizers import FASTTokenizer
-
-    rng = np.random.default_rng(seed)
-    t = np.linspace(0.0, 1.0, horizon)[None, :, None]
-    a, b, c = (rng.uniform(-s, s, (512, 1, dim)) for s in (0.8, 0.5, 0.3))
-    chunks = np.clip(a + b * t + c * np.cos(np.pi * t), -1.0, 1.0)
     out = tempfile.mkdtemp(prefix="contextvla-bench-fast-")
-    FASTTokenizer.fit(chunks, vocab_size=vocab_size, scale=10.0).save(out)
+    FASTTokenizer.fit(smooth_action_chunks(512, horizon, dim, seed), vocab_size=vocab_size, scale=10.0).save(out)
     return out
 
 

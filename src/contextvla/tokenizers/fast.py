@@ -437,3 +437,12 @@ class FASTTokenizer:
         if "num_tokens" in cfg and int(cfg["num_tokens"]) != tok.num_tokens:
             raise ValueError(f"{d}: config says {cfg['num_tokens']} tokens, tokenizer.json has {tok.num_tokens}")
         return tok
+
+
+def smooth_action_chunks(n: int, horizon: int, dim: int, seed: int = 0) -> np.ndarray:
+    """``n`` random smooth normalized chunks (offset + ramp + half cosine per dimension, in [-1, 1]):
+    a stand-in for real action data in tests and random-weight benchmarks."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, horizon)[None, :, None]
+    a, b, c = (rng.uniform(-s, s, (n, 1, dim)) for s in (0.8, 0.5, 0.3))
+    return np.clip(a + b * t + c * np.cos(np.pi * t), -1.0, 1.0)

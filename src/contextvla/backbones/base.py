@@ -1,0 +1,42 @@
+"""What every backbone adapter shares: the parts of a Hugging Face ``*ForConditionalGeneration``
+VLM (``self.vlm``) that the context module and the heads use. Adapters add ``embed_images`` and
+the position hooks (``visual_positions``, ``text_positions``), and override ``rotary`` when the
+family's RoPE needs it."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class VLMBackbone(nn.Module):
+    vlm: nn.Module
+
+    @property
+    def language_model(self) -> nn.Module:
+        return self.vlm.model.language_model
+
+    @property
+    def layers(self) -> nn.ModuleList:
+        return self.language_model.layers
+
+    @property
+    def num_layers(self) -> int:
+        return len(self.layers)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.vlm.config.text_config.hidden_size
+
+    @property
+    def lm_head(self) -> nn.Module:
+        return self.vlm.lm_head
+
+    def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.language_model.embed_tokens(ids)
+
+    def rotary(self, h: torch.Tensor, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.language_model.rotary_emb(h, positions)
+
+    def final_norm(self, h: torch.Tensor) -> torch.Tensor:
+        return self.language_model.norm(h)
