@@ -111,6 +111,29 @@ def test_decode_once_per_camera_window(root):
         assert video_mod.COUNTERS["decoded_frames"] <= len(CAMS) * (14 + 1 + video_mod.DEFAULT_GOP)
 
 
+def test_cache_frames_equals_decoding_and_decodes_each_episode_once(root):
+    plain = MultiFrameDataset(root, num_frames=8, frame_stride=2, action_horizon=4)
+    cached = MultiFrameDataset(root, num_frames=8, frame_stride=2, action_horizon=4, cache_frames=True)
+    assert cached.base.frame_cache_bytes == sum(LENGTHS) * H * W * 3 * len(CAMS)
+    video_mod.reset_counters()
+    order = [13, 5, 31, 12, 25, 40, 0, 19, 32]  # every episode, out of order
+    items = {i: cached[i] for i in order}
+    # one sequential decode per (episode, camera), however many windows were read
+    assert video_mod.COUNTERS["windows"] == len(LENGTHS) * len(CAMS)
+    assert video_mod.COUNTERS["decoded_frames"] <= sum(LENGTHS) * len(CAMS) + len(LENGTHS) * len(CAMS)
+    video_mod.reset_counters()
+    for i in order:
+        ref = plain[i]
+        for c in CAMS:
+            key = f"observation.images.{c}"
+            assert torch.equal(items[i][key], ref[key]), (i, c)
+            assert torch.equal(items[i][f"{key}_is_pad"], ref[f"{key}_is_pad"])
+    cached[7]
+    assert video_mod.COUNTERS["windows"] == len(order) * len(CAMS)  # only the plain reads decoded
+    with pytest.raises(ValueError, match="not all in episode 0"):
+        cached.base.decode("observation.images.front", np.array([10, 12]))
+
+
 def test_subset_of_cameras_and_episodes(root):
     ds = MultiFrameDataset(root, num_frames=2, action_horizon=2, cameras=["wrist"], episodes=[2])
     assert len(ds) == LENGTHS[2] and ds.cameras == ["wrist"]

@@ -220,13 +220,20 @@ class LeRobotDataset(Dataset):
         keys: features to return (default: all); video keys are decoded only when listed.
         episodes: restrict to these episode indices.
         image_size: ``(h, w)`` to resize frames to while decoding (default: stored size).
+        cache_frames: keep every decoded video frame in memory (uint8), one sequential decode
+            per episode and camera on first use; later windows are array slices. For small
+            datasets on CPU-bound machines, where decoding would cost as much as the training step
+            (``frame_cache_bytes`` says how much memory the full cache takes, per process).
     """
 
     def __init__(self, root_or_repo: str | Path, *, delta_indices: Mapping[str, Sequence[int]] | None = None,
                  delta_timestamps: Mapping[str, Sequence[float]] | None = None, keys: Iterable[str] | None = None,
                  episodes: Sequence[int] | None = None, image_size: tuple[int, int] | None = None,
-                 tolerance_s: float = 1e-4, revision: str | None = None, meta: DatasetMeta | None = None):
+                 tolerance_s: float = 1e-4, revision: str | None = None, meta: DatasetMeta | None = None,
+                 cache_frames: bool = False):
         self.meta = meta if meta is not None else DatasetMeta(root_or_repo, revision)
+        self.cache_frames = bool(cache_frames)
+        self._frame_cache: dict[tuple[str, int], np.ndarray] = {}
         self.root = self.meta.root
         self.fps = self.meta.fps
         self.tolerance_s = tolerance_s
@@ -339,10 +346,31 @@ class LeRobotDataset(Dataset):
         if key in self._images:
             return self._decode_images(key, rows)
         ep = int(self._columns["episode_index"][rows[0]])
+        if self.cache_frames:
+            start, end = self.episode_bounds(ep)
+            if rows.min() < start or rows.max() >= end:
+                raise ValueError(f"rows {rows.tolist()} are not all in episode {ep} (rows {start}..{end - 1})")
+            frames = self._frame_cache.get((key, ep))
+            if frames is None:
+                frames = self._decode_video(key, ep, np.arange(start, end))
+                self._frame_cache[key, ep] = frames
+            return frames[rows - start]
+        return self._decode_video(key, ep, rows)
+
+    def _decode_video(self, key: str, ep: int, rows: np.ndarray) -> np.ndarray:
         from_ts = self._video_from[key][self._ep_pos[ep]]
         ts = from_ts + self._columns["timestamp"][rows].astype(np.float64)
         path = self._video_path[key, ep]
         return decode_frames(path, ts, self.fps, tolerance_s=self.tolerance_s, size=self.image_size)
+
+    @property
+    def frame_cache_bytes(self) -> int:
+        """Memory the full ``cache_frames`` cache takes (all selected episodes and cameras)."""
+        total = 0
+        for key in self.video_keys:
+            h, w = self.image_size if self.image_size is not None else self.meta.shape(key)[:2]
+            total += len(self._rows) * int(h) * int(w) * 3
+        return total
 
     def _decode_images(self, key: str, rows: np.ndarray) -> np.ndarray:
         try:

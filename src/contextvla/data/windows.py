@@ -60,13 +60,14 @@ class MultiFrameDataset(Dataset):
         cameras: camera names (``front``) or video keys; default all cameras of the dataset.
         episodes: restrict to these episode indices (e.g. a train/validation split).
         image_size: ``(h, w)`` to resize to while decoding (default: the stored size).
+        cache_frames: keep decoded frames in memory (see :class:`~.reader.LeRobotDataset`).
     """
 
     def __init__(self, root_or_repo: str | Path, num_frames: int, frame_stride: int = 1, action_horizon: int = 1,
                  cameras: Sequence[str] | None = None, *, state_key: str | None = fmt.STATE_KEY,
                  action_key: str = fmt.ACTION_KEY, episodes: Sequence[int] | None = None,
                  image_size: tuple[int, int] | None = None, tolerance_s: float = 1e-4,
-                 revision: str | None = None, meta: DatasetMeta | None = None):
+                 revision: str | None = None, meta: DatasetMeta | None = None, cache_frames: bool = False):
         self.num_frames, self.frame_stride, self.action_horizon = int(num_frames), int(frame_stride), int(action_horizon)
         self._frame_deltas = frame_deltas(self.num_frames, self.frame_stride)
         self._chunk_deltas = chunk_deltas(self.action_horizon)
@@ -80,7 +81,8 @@ class MultiFrameDataset(Dataset):
         self.state_key, self.action_key = state_key, action_key
         keys = [*self.camera_keys, action_key] + ([state_key] if state_key else [])
         self.base = LeRobotDataset(meta.root, keys=keys, episodes=episodes, image_size=image_size,
-                                   tolerance_s=tolerance_s, revision=revision, meta=meta)
+                                   tolerance_s=tolerance_s, revision=revision, meta=meta,
+                                   cache_frames=cache_frames)
         self.episodes = self.base.episodes
 
     @classmethod

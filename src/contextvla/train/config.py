@@ -46,6 +46,7 @@ class DataConfig:
     stats_path: str | None = None  # normalization stats to use instead of meta/stats.json (LeRobot or openpi layout)
     compute_stats: bool = False  # recompute stats (one streaming pass) when meta/stats.json lacks what is needed
     num_workers: int = 2
+    cache_frames: bool = False  # decode each episode's video once and keep the frames in memory (small datasets)
     shuffle: bool = True
     pin_memory: bool | None = None  # None = on CUDA only
     prefetch_factor: int = 2

@@ -137,7 +137,7 @@ def build_dataset(cfg: TrainConfig, policy_config: Any, stats_override: dict | N
     meta.stats = stats  # the check below and the dataset see the stats actually used
     try:
         ds = MultiFrameDataset.for_policy(meta.root, policy_config, resize_images=d.resize_images,
-                                          episodes=d.episodes, meta=meta)
+                                          episodes=d.episodes, meta=meta, cache_frames=d.cache_frames)
     except (ValueError, FileNotFoundError, DatasetFormatError) as e:
         raise TrainError(str(e)) from e
     return ds, stats
