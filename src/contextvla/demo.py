@@ -21,10 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -79,67 +76,21 @@ def generate(path: Path, args: argparse.Namespace) -> Path:
 
 def train_both(data: Path, runs: Path, args: argparse.Namespace) -> dict[str, float]:
     """Two training processes side by side; a combined progress bar from their metrics logs."""
-    from tqdm import tqdm
+    from .experiments import TrainRun, train_runs
 
     print("[2/4] training ContextVLA and single-frame side by side (1 CPU thread each)")
-    procs: dict[str, tuple[subprocess.Popen, float, Any]] = {}
-    timings: dict[str, float] = {}
-    for name, extra in RUNS.items():
-        run_dir = runs / name
-        if (run_dir / "final" / "model.safetensors").is_file():
-            timings[name] = _read_json(run_dir / "demo_train_time.json").get("seconds", float("nan"))
-            print(f"  {name}: reusing {run_dir / 'final'}")
-            continue
-        cmd = [sys.executable, "-m", "contextvla", "train", "--preset", "cpu-demo", f"dataset.path={data}",
-               f"output_dir={run_dir}", f"steps={args.steps}", f"batch_size={args.batch_size}",
-               f"seed={args.seed}", "overwrite=true", *extra, *args.overrides]
-        run_dir.mkdir(parents=True, exist_ok=True)
-        log = open(run_dir / "demo_train.log", "w")
-        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.perf_counter(), log)
-    if procs:
-        bars = {n: tqdm(total=args.steps, desc=f"train {n:<10}", position=i, unit="step")
-                for i, n in enumerate(procs)}
-        while procs:
-            time.sleep(2.0)
-            for name in list(procs):
-                proc, t0, log = procs[name]
-                bar = bars[name]
-                bar.n = _last_step(runs / name)
-                bar.refresh()
-                if proc.poll() is None:
-                    continue
-                log.close()
-                if proc.returncode != 0:
-                    tail = (runs / name / "demo_train.log").read_text()[-2000:]
-                    raise RuntimeError(f"training {name} failed (exit {proc.returncode}); log tail:\n{tail}")
-                timings[name] = time.perf_counter() - t0
-                (runs / name / "demo_train_time.json").write_text(json.dumps({"seconds": timings[name]}))
-                bar.n = args.steps
-                bar.close()
-                del procs[name]
-    return timings
-
-
-def _last_step(run_dir: Path) -> int:
-    path = run_dir / "metrics.jsonl"
-    if not path.is_file():
-        return 0
-    lines = path.read_text().strip().splitlines()
-    try:
-        return int(json.loads(lines[-1]).get("step", 0)) if lines else 0
-    except (ValueError, json.JSONDecodeError):
-        return 0
-
-
-def _read_json(path: Path) -> Any:
-    return json.loads(path.read_text()) if path.is_file() else {}
+    return train_runs([TrainRun(name, data, runs / name, extra) for name, extra in RUNS.items()],
+                      preset="cpu-demo", steps=args.steps,
+                      common=[f"batch_size={args.batch_size}", f"seed={args.seed}", "overwrite=true"],
+                      extra=args.overrides, jobs=2, threads_per_job=1,
+                      log_name="demo_train.log", time_name="demo_train_time.json")
 
 
 # ----------------------------------------------------------------------------------------------
 def evaluate_all(out: Path, args: argparse.Namespace) -> dict[str, dict]:
     from .eval import compare
     from .eval.policies import HandoverFactory
+    from .experiments import read_json
 
     ckpts = {name: out / "runs" / name / "final" for name in RUNS}
     results: dict[str, dict] = {}
@@ -156,12 +107,13 @@ def evaluate_all(out: Path, args: argparse.Namespace) -> dict[str, dict]:
             print(f"[3/4] evaluating ({check}): {args.eval_episodes} episodes per policy, same seeds")
             compare(policies, TASK, episodes=args.eval_episodes, seed=10_000 + args.seed, out_dir=eval_dir,
                     names=list(RUNS), videos=1 if check == "rollout" else 0, workers=2, progress=True)
-        results[check] = _read_json(cached)
+        results[check] = read_json(cached)
     return results
 
 
 def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wall: float,
               args: argparse.Namespace) -> str:
+    from .experiments import plot_training_curves, rate_cell
     from .train.logging import plot_loss_curve
 
     rows = []
@@ -175,7 +127,8 @@ def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wa
             "latency_ms": roll.get("replan_latency_ms") or roll.get("latency_ms"),
             "train_min": timings.get(name, float("nan")) / 60,
         })
-    curves = _plot_curves(out, [out / "runs" / n for n in RUNS])
+    curves = plot_training_curves(out / "training_curves.png", [out / "runs" / n for n in RUNS],
+                                  title=f"training on {TASK}")
     for n in RUNS:
         plot_loss_curve(out / "runs" / n)
     for n in RUNS:
@@ -186,16 +139,12 @@ def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wa
         if png.is_file():
             shutil.copy(png, out / f"success_{check}.png")
 
-    def rate(r: dict) -> str:
-        lo, hi = r.get("ci95", [float("nan")] * 2)
-        return f"{r['k']}/{r['n']} ({100 * r['rate']:.0f}%, CI {100 * lo:.0f}-{100 * hi:.0f})"
-
     lines = ["| policy | success (A->B->A) | partial (reached B) | handover success | ms per inference call | "
              "train time |", "|---|---|---|---|---|---|"]
     for r in rows:
         lat = r["latency_ms"] or {}
-        lines.append(f"| {r['policy']} | {rate(r['success'])} | {rate(r['partial_success'])} | "
-                     f"{rate(r['handover_success'])} | {lat.get('median_ms', float('nan')):.1f} | "
+        lines.append(f"| {r['policy']} | {rate_cell(r['success'])} | {rate_cell(r['partial_success'])} | "
+                     f"{rate_cell(r['handover_success'])} | {lat.get('median_ms', float('nan')):.1f} | "
                      f"{r['train_min']:.1f} min |")
     table = "\n".join(lines)
     md = (f"# contextvla demo: {TASK}\n\n{table}\n\n{args.episodes} demonstrations, {args.steps} steps, batch "
@@ -213,32 +162,6 @@ def _policy_summary(comparison: list[dict], name: str) -> dict:
         if entry.get("policy") == name:
             return entry
     raise KeyError(f"no results for policy {name!r} in the comparison (have {[e.get('policy') for e in comparison]})")
-
-
-def _plot_curves(out: Path, run_dirs: list[Path]) -> Path | None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for d in run_dirs:
-        path = d / "metrics.jsonl"
-        if not path.is_file():
-            continue
-        recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-        recs = [r for r in recs if "loss" in r and "step" in r]
-        ax.plot([r["step"] for r in recs], [r["loss"] for r in recs], label=d.name)
-    ax.set_xlabel("step")
-    ax.set_ylabel("flow-matching loss")
-    ax.set_yscale("log")
-    ax.legend()
-    ax.set_title(f"training on {TASK}")
-    fig.tight_layout()
-    path = out / "training_curves.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,190 @@
+"""Experiment orchestration shared by ``contextvla demo`` and ``contextvla reproduce``.
+
+- :class:`TrainRun` + :func:`train_runs`: training runs as ``python -m contextvla train``
+  subprocesses, at most ``jobs`` at once (``threads_per_job`` CPU threads each), with one tqdm bar
+  per running run read from its ``metrics.jsonl``. A run whose ``final/model.safetensors`` exists
+  is skipped (its train time is read back from the json saved next to it), so an interrupted
+  experiment resumes; a failing run raises :class:`TrainRunError` with its name and log tail.
+- :func:`rate_cell`: the ``k/n (rate%, CI lo-hi)`` cell of a success-rate summary.
+- :func:`plot_training_curves`: the loss curves of several runs in one PNG.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+POLL_S = 2.0  # seconds between two looks at the running processes
+
+
+class TrainRunError(RuntimeError):
+    """A training subprocess failed, or a finished run was trained with other settings."""
+
+
+@dataclass
+class TrainRun:
+    """One training run: ``name`` (for bars and errors), its dataset, run directory and overrides."""
+
+    name: str
+    data: Path
+    run_dir: Path
+    overrides: list[str] = field(default_factory=list)  # train-config overrides of this run (``key=value``)
+
+
+def train_command(run: TrainRun, preset: str, steps: int, common: Sequence[str] = (),
+                  extra: Sequence[str] = ()) -> list[str]:
+    """The ``contextvla train`` command line of ``run`` (later overrides win: common, run, extra)."""
+    return [sys.executable, "-m", "contextvla", "train", "--preset", preset, f"dataset.path={run.data}",
+            f"output_dir={run.run_dir}", f"steps={steps}", *common, *run.overrides, *extra]
+
+
+def launch(cmd: list[str], log: Any, env: dict[str, str]) -> subprocess.Popen:
+    """Start one training process (a separate function so that tests can replace it)."""
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def is_trained(run_dir: Path) -> bool:
+    return (Path(run_dir) / "final" / "model.safetensors").is_file()
+
+
+def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Sequence[str] = (),
+               extra: Sequence[str] = (), jobs: int = 2, threads_per_job: int | None = 1,
+               log_name: str = "train.log", time_name: str = "train_time.json",
+               check_settings: bool = False) -> dict[str, float]:
+    """Train ``runs`` (at most ``jobs`` processes at once); returns ``{name: train wall seconds}``.
+
+    Each process gets ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` = ``threads_per_job`` (None: left
+    as they are) and writes its output to ``<run_dir>/<log_name>``; its wall time goes to
+    ``<run_dir>/<time_name>``. With ``check_settings``, that json also records the overrides, and
+    reusing a finished run trained with other ones raises (instead of mixing two settings).
+    """
+    from tqdm import tqdm
+
+    timings: dict[str, float] = {}
+    queue: list[tuple[TrainRun, list[str]]] = []
+    for run in runs:
+        cmd = train_command(run, preset, steps, common, extra)
+        saved = read_json(run.run_dir / time_name)
+        if is_trained(run.run_dir):
+            if check_settings and "overrides" in saved and saved["overrides"] != cmd[4:]:  # after "train"
+                raise TrainRunError(
+                    f"run {run.name!r} in {run.run_dir} was trained with other settings:\n  saved: "
+                    f"{' '.join(saved['overrides'])}\n  now:   {' '.join(cmd[4:])}\n"
+                    "use --fresh or another --out to train it again")
+            timings[run.name] = saved.get("seconds", float("nan"))
+            print(f"  {run.name}: reusing {run.run_dir / 'final'}")
+            continue
+        queue.append((run, cmd))
+    if not queue:
+        return timings
+    env = dict(os.environ)
+    if threads_per_job is not None:
+        env.update(OMP_NUM_THREADS=str(threads_per_job), MKL_NUM_THREADS=str(threads_per_job))
+    jobs = max(1, int(jobs))
+    total = tqdm(total=len(queue), desc="training runs", unit="run", position=jobs) if len(queue) > jobs else None
+    running: dict[str, tuple[TrainRun, list[str], subprocess.Popen, float, Any, Any, int]] = {}
+    free_slots = list(range(jobs))
+    try:
+        while queue or running:
+            while queue and free_slots:
+                run, cmd = queue.pop(0)
+                run.run_dir.mkdir(parents=True, exist_ok=True)
+                log = open(run.run_dir / log_name, "w")  # noqa: SIM115 (closed when the run ends)
+                slot = free_slots.pop(0)
+                bar = tqdm(total=steps, desc=f"train {run.name:<10}", position=slot, unit="step")
+                running[run.name] = (run, cmd, launch(cmd, log, env), time.perf_counter(), log, bar, slot)
+            time.sleep(POLL_S)
+            for name in list(running):
+                run, cmd, proc, t0, log, bar, slot = running[name]
+                bar.n = last_step(run.run_dir)
+                bar.refresh()
+                if proc.poll() is None:
+                    continue
+                log.close()
+                if proc.returncode != 0:
+                    tail = (run.run_dir / log_name).read_text()[-2000:]
+                    raise TrainRunError(f"training {name} failed (exit {proc.returncode}); log tail:\n{tail}")
+                timings[name] = time.perf_counter() - t0
+                record: dict[str, Any] = {"seconds": timings[name]}
+                if check_settings:
+                    record["overrides"] = cmd[4:]
+                (run.run_dir / time_name).write_text(json.dumps(record))
+                bar.n = steps
+                bar.close()
+                del running[name]
+                free_slots.append(slot)
+                free_slots.sort()
+                if total is not None:
+                    total.update(1)
+    finally:
+        for _run, _cmd, proc, _t0, log, bar, _slot in running.values():  # after a failure: stop the others
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+            log.close()
+            bar.close()
+        if total is not None:
+            total.close()
+    return timings
+
+
+def last_step(run_dir: Path) -> int:
+    """The last step logged in ``<run_dir>/metrics.jsonl`` (0 when there is none yet)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return 0
+    lines = path.read_text().strip().splitlines()
+    try:
+        return int(json.loads(lines[-1]).get("step", 0)) if lines else 0
+    except (ValueError, json.JSONDecodeError):
+        return 0
+
+
+def read_json(path: Path) -> Any:
+    """The parsed json file, or ``{}`` when it does not exist."""
+    path = Path(path)
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def rate_cell(r: dict, ci: bool = True) -> str:
+    """``"9/20 (45%, CI 26-66)"`` (or ``"9/20 (45%)"``) for a ``rate_summary`` dict."""
+    if not ci:
+        return f"{r['k']}/{r['n']} ({100 * r['rate']:.0f}%)"
+    lo, hi = r.get("ci95", [float("nan")] * 2)
+    return f"{r['k']}/{r['n']} ({100 * r['rate']:.0f}%, CI {100 * lo:.0f}-{100 * hi:.0f})"
+
+
+def plot_training_curves(path: Path, run_dirs: Sequence[Path], title: str,
+                         labels: Sequence[str] | None = None) -> Path:
+    """Loss against step of each run (from its ``metrics.jsonl``) in one log-scale PNG at ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for i, d in enumerate(run_dirs):
+        metrics = Path(d) / "metrics.jsonl"
+        if not metrics.is_file():
+            continue
+        recs = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+        recs = [r for r in recs if "loss" in r and "step" in r]
+        ax.plot([r["step"] for r in recs], [r["loss"] for r in recs], label=labels[i] if labels else Path(d).name)
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

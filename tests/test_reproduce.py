@@ -1,0 +1,336 @@
+"""`contextvla reproduce`: the run plan, the budgets, resumability, the tables, the errors; and the shared
+training orchestration of `contextvla.experiments` (parallel subprocesses, resume, failures)."""
+
+import argparse
+import contextlib
+import json
+import sys
+
+import pytest
+
+from contextvla import experiments, reproduce
+from contextvla.cli import main
+from contextvla.config import ContextVLAConfig
+from contextvla.experiments import TrainRun, TrainRunError, train_runs
+from contextvla.reproduce import ReproduceError, build_plan, check_plan
+
+
+def _by_key(plan):
+    return {r.key: r.overrides for r in plan.runs}
+
+
+# ----------------------------------------------------------------------------------------------
+# the plan
+# ----------------------------------------------------------------------------------------------
+def test_plan_covers_every_task_dedups_and_sets_the_method_overrides():
+    plan = build_plan()
+    assert plan.tasks == ["pnp-twice", "cover-stack", "clench", "pick-place"]
+    names = {t: [r.name for r in plan.runs if r.task == t] for t in plan.tasks}
+    assert names["pnp-twice"] == ["single", "full", "contextvla", "drop", "contextvla-f2", "contextvla-f4",
+                                  "contextvla-n1", "contextvla-n4"]  # 8 frames n=2 trained once
+    for t in ("cover-stack", "clench", "pick-place"):
+        assert names[t] == ["single", "full", "contextvla", "drop"]
+    assert len(plan.runs) == 20 and len({r.key for r in plan.runs}) == 20
+    runs = _by_key(plan)
+    assert runs["clench/single"] == ("policy.mode=single",)
+    assert runs["clench/full"] == ("policy.mode=full", "policy.num_frames=8")
+    assert runs["clench/contextvla"] == ("policy.mode=contextvla", "policy.num_frames=8", "policy.compress_layer=2")
+    assert runs["clench/drop"] == ("policy.mode=drop", "policy.num_frames=8", "policy.compress_layer=2")
+    assert runs["pnp-twice/contextvla-f2"] == ("policy.mode=contextvla", "policy.num_frames=2",
+                                               "policy.compress_layer=2")
+    assert runs["pnp-twice/contextvla-f4"][1] == "policy.num_frames=4"
+    assert runs["pnp-twice/contextvla-n1"] == ("policy.mode=contextvla", "policy.num_frames=8",
+                                               "policy.compress_layer=1")
+    assert runs["pnp-twice/contextvla-n4"][2] == "policy.compress_layer=4"
+    # Table 7: frames 2/4/8 at n=2, then n=1/2/4 at 8 frames; both 8-frame n=2 rows are the shared run
+    assert plan.ablation == [(2, 2, "contextvla-f2"), (4, 2, "contextvla-f4"), (8, 2, "contextvla"),
+                             (8, 1, "contextvla-n1"), (8, 2, "contextvla"), (8, 4, "contextvla-n4")]
+
+
+def test_tasks_and_only_filters_and_their_errors(capsys):
+    plan = build_plan(tasks=["clench,pnp-twice"], only=["drop", "contextvla-f2"])
+    assert plan.tasks == ["pnp-twice", "clench"]  # suite order
+    assert [r.key for r in plan.runs] == ["pnp-twice/drop", "pnp-twice/contextvla-f2", "clench/drop"]
+    assert [name for *_, name in plan.ablation] == ["contextvla-f2", "", "", "", "", ""]
+    assert build_plan(tasks=["clench"], only=["single"]).ablation == []
+
+    with pytest.raises(ReproduceError, match="valid tasks: pnp-twice, cover-stack, clench, pick-place"):
+        build_plan(tasks=["pnp-twice,nope"])
+    with pytest.raises(ReproduceError, match=r"\['contextvla-f3'\].*valid names: single, full, contextvla, drop"):
+        build_plan(only=["contextvla-f3"])
+    with pytest.raises(ReproduceError, match="selects no run"):
+        build_plan(tasks=["clench"], only=["contextvla-n1"])
+    # through the command line: exit 2 and the valid names, before any work
+    assert main(["reproduce", "--tasks", "no-such-task"]) == 2
+    err = capsys.readouterr().err
+    assert "no-such-task" in err and "pick-place" in err
+    assert main(["reproduce", "--only", "single,bogus"]) == 2
+    assert "bogus" in capsys.readouterr().err
+
+
+def test_budgets_check_every_run_config_up_front(tmp_path):
+    layers = ContextVLAConfig.from_preset("demo").num_layers
+    cpu = reproduce.BUDGETS["cpu"]
+    assert (cpu.preset, cpu.jobs, cpu.threads_per_job) == ("cpu-demo", 2, 1)
+    plan = build_plan(tasks=["pnp-twice"])
+    check_plan(plan, cpu, [])
+    # n must be below the policy's depth: the demo policy's 4 blocks cannot take n=4
+    assert list(plan.skipped) == (["pnp-twice/contextvla-n4"] if layers <= 4 else [])
+    if plan.skipped:
+        assert "compress_layer=4" in plan.skipped["pnp-twice/contextvla-n4"]
+    plan = build_plan(tasks=["pnp-twice"])
+    check_plan(plan, reproduce.BUDGETS["gpu"], [])
+    assert plan.skipped == {}
+    with pytest.raises(ReproduceError, match="optimizer.lrr"):
+        check_plan(plan, cpu, ["optimizer.lrr=1"])
+
+
+def test_dry_run_prints_the_budget_and_the_train_commands(tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert main(["reproduce", "--dry-run", "--budget", "gpu", "--tasks", "pnp-twice", "--only", "drop,contextvla-f4",
+                 "--steps", "7", "--jobs", "3", "--set", "optimizer.lr=1e-4", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "budget gpu" in text and "7 steps" in text and "3 training job(s)" in text and "2 training run(s)" in text
+    cmds = [line.split() for line in text.splitlines() if line.startswith("python -m contextvla train")]
+    assert len(cmds) == 2
+    drop = cmds[0]
+    assert drop[drop.index("--preset") + 1] == "cpu-small"
+    assert f"dataset.path={out / 'data' / 'pnp-twice'}" in drop
+    assert f"output_dir={out / 'runs' / 'pnp-twice' / 'drop'}" in drop
+    assert {"steps=7", "device=cuda", "policy.mode=drop", "policy.num_frames=8", "policy.compress_layer=2"} <= set(drop)
+    assert drop[-1] == "optimizer.lr=1e-4"  # --set comes last: it wins
+    assert "policy.num_frames=4" in cmds[1]
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# experiments.train_runs: subprocesses (stand-ins for `contextvla train`), parallelism, resume, errors
+# ----------------------------------------------------------------------------------------------
+FAKE_TRAIN = r"""
+import json, sys, time
+from pathlib import Path
+run = Path(sys.argv[1])
+time.sleep(float(sys.argv[2]))
+print("fake training log line")
+if sys.argv[3] != "0":
+    print("boom: the loss exploded")
+    sys.exit(int(sys.argv[3]))
+(run / "metrics.jsonl").write_text(json.dumps({"step": 3, "loss": 1.0}) + "\n")
+(run / "final").mkdir()
+(run / "final" / "model.safetensors").write_bytes(b"x")
+"""
+
+
+@pytest.fixture
+def fake_trainer(monkeypatch):
+    """Replace the `contextvla train` launch with a quick Python process; record what was launched."""
+    launched, alive = [], []
+
+    def launch(cmd, log, env, fail=None, sleep="0.3"):
+        out = next(a.split("=", 1)[1] for a in cmd if a.startswith("output_dir="))
+        code = "3" if fail and out.endswith(fail) else "0"
+        alive.append(sum(p.poll() is None for p in launched_procs))
+        launched.append({"cmd": cmd, "threads": env.get("OMP_NUM_THREADS")})
+        proc = experiments.subprocess.Popen([sys.executable, "-c", FAKE_TRAIN, out, sleep, code], stdout=log,
+                                            stderr=experiments.subprocess.STDOUT)
+        launched_procs.append(proc)
+        return proc
+
+    launched_procs = []
+    monkeypatch.setattr(experiments, "POLL_S", 0.05)
+    monkeypatch.setattr(experiments, "launch", launch)
+    return launched, alive, monkeypatch
+
+
+def test_train_runs_parallel_resumable_and_checked(tmp_path, fake_trainer):
+    launched, alive, _ = fake_trainer
+    runs = [TrainRun(n, tmp_path / "data", tmp_path / n, [f"policy.mode={n}"]) for n in ("a", "b", "c")]
+    timings = train_runs(runs, preset="tiny", steps=3, common=["seed=0"], extra=["optimizer.lr=1"], jobs=2,
+                         threads_per_job=1, check_settings=True)
+    assert set(timings) == {"a", "b", "c"} and all(t > 0.2 for t in timings.values())
+    assert max(alive) <= 1  # never more than 2 processes at once
+    assert all(x["threads"] == "1" for x in launched)
+    assert launched[0]["cmd"][3:] == ["train", "--preset", "tiny", f"dataset.path={tmp_path / 'data'}",
+                                      f"output_dir={tmp_path / 'a'}", "steps=3", "seed=0", "policy.mode=a",
+                                      "optimizer.lr=1"]
+    saved = json.loads((tmp_path / "b" / "train_time.json").read_text())
+    assert saved["seconds"] == timings["b"] and "policy.mode=b" in saved["overrides"]
+    assert "fake training log line" in (tmp_path / "c" / "train.log").read_text()
+
+    # a second call launches nothing and reads the train times back
+    launched.clear()
+    assert train_runs(runs, preset="tiny", steps=3, common=["seed=0"], extra=["optimizer.lr=1"],
+                      check_settings=True) == timings
+    assert launched == []
+    # other settings for a finished run: an error, not a silent mix
+    with pytest.raises(TrainRunError, match="run 'a' .* other settings"):
+        train_runs(runs, preset="tiny", steps=4, common=["seed=0"], extra=["optimizer.lr=1"], check_settings=True)
+
+
+def test_train_runs_failure_names_the_run_and_stops_the_others(tmp_path, fake_trainer):
+    *_, monkeypatch = fake_trainer
+    real = experiments.launch
+    monkeypatch.setattr(experiments, "launch",
+                        lambda cmd, log, env: real(cmd, log, env, fail="bad", sleep="0.1" if any(a.endswith("/bad") for a in cmd) else "30"))
+    runs = [TrainRun(n, tmp_path / "data", tmp_path / n) for n in ("slow", "bad")]
+    with pytest.raises(TrainRunError, match=r"training bad failed \(exit 3\)") as e:
+        train_runs(runs, preset="tiny", steps=3, jobs=2)
+    assert "boom: the loss exploded" in str(e.value)
+    assert not (tmp_path / "slow" / "final").exists()  # terminated, not left running
+
+
+def test_demo_trains_through_the_shared_orchestration(tmp_path, fake_trainer, capsys):
+    from contextvla import demo
+
+    launched, *_ = fake_trainer
+    args = argparse.Namespace(steps=3, batch_size=8, seed=1, overrides=["policy.compress_layer=1"])
+    timings = demo.train_both(tmp_path / "data", tmp_path / "runs", args)
+    assert set(timings) == set(demo.RUNS)
+    for (name, extra), x in zip(demo.RUNS.items(), launched):
+        assert x["cmd"][3:] == ["train", "--preset", "cpu-demo", f"dataset.path={tmp_path / 'data'}",
+                                f"output_dir={tmp_path / 'runs' / name}", "steps=3", "batch_size=8", "seed=1",
+                                "overwrite=true", *extra, "policy.compress_layer=1"]
+        assert x["threads"] == "1"
+        assert json.loads((tmp_path / "runs" / name / "demo_train_time.json").read_text()) == {"seconds": timings[name]}
+        assert (tmp_path / "runs" / name / "demo_train.log").is_file()
+    launched.clear()
+    assert demo.train_both(tmp_path / "data", tmp_path / "runs", args) == timings and launched == []
+    assert "contextvla: reusing" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------------------------
+# the tables, from result jsons written by hand
+# ----------------------------------------------------------------------------------------------
+def _rate(k, n):
+    return {"k": k, "n": n, "rate": k / n, "ci95": [max(0.0, k / n - 0.2), min(1.0, k / n + 0.2)]}
+
+
+def _fake_eval(out, task, name, k, partial, n=10, ms=12.5, train_s=120.0):
+    d = out / "eval" / task / name
+    d.mkdir(parents=True)
+    per = [{"seed": 10_000 + i, "success": i < k, "partial_success": i < partial} for i in range(n)]
+    (d / "results.json").write_text(json.dumps({
+        "task": task, "policy": name, "episodes": n, "seeds": [10_000 + i for i in range(n)],
+        "success": _rate(k, n), "partial_success": _rate(partial, n), "mean_length": 100.0,
+        "latency_ms": {"median_ms": 0.5}, "replan_latency_ms": {"median_ms": ms}, "wall_s": 60.0,
+        "per_episode": per}))
+    run = out / "runs" / task / name
+    run.mkdir(parents=True)
+    (run / "train_time.json").write_text(json.dumps({"seconds": train_s}))
+
+
+def _args(**kw):
+    return argparse.Namespace(**{"suite": "nonmarkov", "seed": 0, "overrides": [], **kw})
+
+
+def test_tables_are_built_from_the_result_jsons(tmp_path):
+    plan = build_plan(tasks=["pnp-twice", "clench"])
+    plan.skipped["pnp-twice/contextvla-n4"] = "compress_layer=4 must be in [1, 3]"
+    budget = reproduce.replace(reproduce.BUDGETS["cpu"], eval_episodes=10)
+    _fake_eval(tmp_path, "pnp-twice", "single", 0, 2)
+    _fake_eval(tmp_path, "pnp-twice", "contextvla", 6, 9, ms=20.0, train_s=300.0)
+    _fake_eval(tmp_path, "pnp-twice", "contextvla-f2", 3, 5, ms=10.0)
+    _fake_eval(tmp_path, "clench", "single", 1, 4)
+    _fake_eval(tmp_path, "clench", "contextvla", 9, 10)
+    _fake_eval(tmp_path, "clench", "full", 5, 5)
+
+    md = reproduce.write_report(tmp_path, plan, budget, _args(), wall_s=90.0)
+    lines = md.splitlines()
+    t4 = lines.index("| method | pnp-twice | clench | average |")
+    assert lines[t4 + 1] == "|---|---|---|---|"
+    rows = lines[t4 + 2:t4 + 6]
+    assert [r.split(" | ")[0] for r in rows] == ["| single", "| full", "| contextvla", "| drop"]
+    assert rows[0] == "| single | 0/10 (0%); partial 2/10 (20%) | 1/10 (10%); partial 4/10 (40%) | 5%; partial 30% |"
+    assert rows[1] == "| full | - | 5/10 (50%); partial 5/10 (50%) | 50%; partial 50% (1 of 2 tasks) |"
+    assert rows[2].startswith("| contextvla | 6/10 (60%); partial 9/10 (90%) | 9/10 (90%); partial 10/10 (100%) "
+                              "| 75%; partial 95% |")
+    assert rows[3] == "| drop | - | - | - |"
+
+    t7 = lines.index("| frames | n | run | success | partial | train time | ms per inference call |")
+    table7 = lines[t7 + 2:t7 + 8]
+    assert [tuple(r.split(" | ")[:3]) for r in table7] == [
+        ("| 2", "2", "contextvla-f2"), ("| 4", "2", "contextvla-f4"), ("| 8", "2", "contextvla"),
+        ("| 8", "1", "contextvla-n1"), ("| 8", "2", "contextvla"), ("| 8", "4", "contextvla-n4 (not trained: see below)")]
+    assert table7[0] == "| 2 | 2 | contextvla-f2 | 3/10 (30%, CI 10-50) | 5/10 (50%, CI 30-70) | 2.0 min | 10.0 |"
+    assert table7[2].endswith("| 5.0 min | 20.0 |")
+    assert table7[1] == "| 4 | 2 | contextvla-f4 | - | - | - | - |"
+    assert "| n/a | n/a |" in table7[5]
+    assert "- pnp-twice contextvla-n4: compress_layer=4" in md
+    assert "Wall time of this invocation 1.5 min" in md and "clench contextvla 0.008" in md  # McNemar: 8 vs 0 discordant
+
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["wall_s"] == 90.0 and results["train_s_total"] == 5 * 120.0 + 300.0
+    rec = next(r for r in results["runs"] if r["task"] == "pnp-twice" and r["name"] == "contextvla")
+    assert rec["success"]["k"] == 6 and rec["ms_per_call"] == 20.0 and rec["train_s"] == 300.0
+    assert (tmp_path / "results.md").read_text() == md
+    for png in ("table4.png", "table7.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ----------------------------------------------------------------------------------------------
+# end to end on one task (real generation, training and evaluation; tiny settings), then resume
+# ----------------------------------------------------------------------------------------------
+class _InProcessTrain:
+    """`contextvla train` run here, through the real command line (saves the interpreter and torch start-up)."""
+
+    def __init__(self, cmd, log, env):
+        assert cmd[1:4] == ["-m", "contextvla", "train"]
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            self.returncode = main(cmd[3:])
+
+    def poll(self):
+        return self.returncode
+
+    def terminate(self):
+        pass
+
+    def wait(self):
+        return self.returncode
+
+
+def test_reproduce_one_task_end_to_end_then_resumes(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("mujoco")
+    import contextvla.eval
+    import contextvla.sim.generate
+
+    monkeypatch.setattr(experiments, "POLL_S", 0.01)
+    monkeypatch.setattr(experiments, "launch", _InProcessTrain)
+    out = tmp_path / "rep"
+    argv = ["reproduce", "--tasks", "clench", "--only", "single,contextvla", "--episodes", "2", "--steps", "2",
+            "--batch-size", "4", "--eval-episodes", "1", "--jobs", "1", "--workers", "1", "--videos", "0",
+            "--set", "logging.progress_bar=false", "--set", "logging.tensorboard=false", "--out", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "budget cpu" in text and "2 training run(s)" in text
+    results = json.loads((out / "results.json").read_text())
+    assert results["tasks"] == ["clench"] and [r["name"] for r in results["runs"]] == ["single", "contextvla"]
+    for rec in results["runs"]:
+        assert rec["success"]["n"] == 1 and rec["ms_per_call"] > 0 and rec["train_s"] > 0
+        assert rec["policy"]["mode"] == rec["name"] and rec["policy"]["preset"] == "demo"
+    assert results["runs"][1]["policy"]["num_frames"] == 8 and results["runs"][1]["policy"]["compress_layer"] == 2
+    md = (out / "results.md").read_text()
+    assert "| method | clench | average |" in md and "| drop | - | - |" in md and "Table 7" not in md
+    assert (out / "table4.png").is_file() and (out / "training_curves_clench.png").is_file()
+    cmp_md = (out / "eval" / "clench" / "comparison.md").read_text()
+    assert "| single |" in cmp_md and "| contextvla |" in cmp_md
+
+    # a second invocation reuses every stage
+    calls = []
+    monkeypatch.setattr(experiments, "launch", lambda *a: calls.append("train"))
+    monkeypatch.setattr(contextvla.sim.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
+    real_compare = contextvla.eval.compare
+    monkeypatch.setattr(contextvla.eval, "compare", lambda p, *a, **k: calls.append(k["names"]) or real_compare(p, *a, **k))
+    assert main(argv) == 0
+    assert calls == []
+    assert "reusing" in capsys.readouterr().out
+    # one evaluation gone: only that run is evaluated again, the comparison still has both
+    (out / "eval" / "clench" / "contextvla" / "results.json").unlink()
+    assert main(argv) == 0
+    assert calls == [["contextvla"]]
+    assert "| single |" in (out / "eval" / "clench" / "comparison.md").read_text()
+    capsys.readouterr()
+    # settings that contradict what is on disk stop with an error
+    assert main([*argv, "--episodes", "3"]) == 2
+    assert "use --fresh" in capsys.readouterr().err
+    assert main([*argv, "--steps", "3"]) == 1
+    assert "other settings" in capsys.readouterr().err
