@@ -1,5 +1,7 @@
 """Small builders shared by tests."""
 
+import contextlib
+
 import torch
 
 
@@ -34,3 +36,23 @@ def smooth_chunks(n, horizon=8, dim=3, seed=0):
     from contextvla.tokenizers.fast import smooth_action_chunks
 
     return smooth_action_chunks(n, horizon, dim, seed)
+
+
+class InProcessTrain:
+    """`contextvla train` run here, through the real command line (saves the interpreter and torch start-up)."""
+
+    def __init__(self, cmd, log, env):
+        assert cmd[1:4] == ["-m", "contextvla", "train"]
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            from contextvla.cli import main
+
+            self.returncode = main(cmd[3:])
+
+    def poll(self):
+        return self.returncode
+
+    def terminate(self):
+        pass
+
+    def wait(self):
+        return self.returncode

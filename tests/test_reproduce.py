@@ -2,7 +2,6 @@
 training orchestration of `contextvla.experiments` (parallel subprocesses, resume, failures)."""
 
 import argparse
-import contextlib
 import json
 import sys
 
@@ -13,6 +12,8 @@ from contextvla.cli import main
 from contextvla.config import ContextVLAConfig
 from contextvla.experiments import TrainRun, TrainRunError, train_runs
 from contextvla.reproduce import ReproduceError, build_plan, check_plan
+
+from helpers import InProcessTrain
 
 
 def _by_key(plan):
@@ -270,31 +271,13 @@ def test_tables_are_built_from_the_result_jsons(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # end to end on one task (real generation, training and evaluation; tiny settings), then resume
 # ----------------------------------------------------------------------------------------------
-class _InProcessTrain:
-    """`contextvla train` run here, through the real command line (saves the interpreter and torch start-up)."""
-
-    def __init__(self, cmd, log, env):
-        assert cmd[1:4] == ["-m", "contextvla", "train"]
-        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-            self.returncode = main(cmd[3:])
-
-    def poll(self):
-        return self.returncode
-
-    def terminate(self):
-        pass
-
-    def wait(self):
-        return self.returncode
-
-
 def test_reproduce_one_task_end_to_end_then_resumes(tmp_path, monkeypatch, capsys):
     pytest.importorskip("mujoco")
     import contextvla.eval
     import contextvla.sim.generate
 
     monkeypatch.setattr(experiments, "POLL_S", 0.01)
-    monkeypatch.setattr(experiments, "launch", _InProcessTrain)
+    monkeypatch.setattr(experiments, "launch", InProcessTrain)
     out = tmp_path / "rep"
     argv = ["reproduce", "--tasks", "clench", "--only", "single,contextvla", "--episodes", "2", "--steps", "2",
             "--batch-size", "4", "--eval-episodes", "1", "--jobs", "1", "--workers", "1", "--videos", "0",

@@ -24,7 +24,7 @@ import json
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 TASK = "pnp-twice"
 HANDOVER_PHASE = "carry_to_b"  # the expert has grasped the cube on A and starts carrying it to B
@@ -55,8 +55,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"contextvla demo: {TASK}, {args.episodes} demonstrations, {args.steps} steps x 2 policies, "
           f"{args.eval_episodes} evaluation episodes -> {out}")
     data = generate(out / "data" / TASK, args)
-    timings = train_both(data, out / "runs", args)
-    results = evaluate_all(out, args)
+    evaluation = PipelinedEvaluation(out, args)
+    timings = train_both(data, out / "runs", args, on_finish=evaluation.on_trained)
+    results = evaluation.finish()
     summary = summarize(out, results, timings, time.perf_counter() - start, args)
     print(summary)
     print(f"total wall time {(time.perf_counter() - start) / 60:.1f} min; files in {out}")
@@ -74,8 +75,10 @@ def generate(path: Path, args: argparse.Namespace) -> Path:
     return generate_dataset(TASK, args.episodes, path, workers=2, seed=args.seed, overwrite=True)
 
 
-def train_both(data: Path, runs: Path, args: argparse.Namespace) -> dict[str, float]:
-    """Two training processes side by side; a combined progress bar from their metrics logs."""
+def train_both(data: Path, runs: Path, args: argparse.Namespace,
+               on_finish: Callable[[Any], None] | None = None) -> dict[str, float]:
+    """Two training processes side by side; a combined progress bar from their metrics logs.
+    ``on_finish(run)`` is called as soon as one of them is trained."""
     from .experiments import TrainRun, train_runs
 
     print("[2/4] training ContextVLA and single-frame side by side (1 CPU thread each)")
@@ -83,32 +86,82 @@ def train_both(data: Path, runs: Path, args: argparse.Namespace) -> dict[str, fl
                       preset="cpu-demo", steps=args.steps,
                       common=[f"batch_size={args.batch_size}", f"seed={args.seed}", "overwrite=true"],
                       extra=args.overrides, jobs=2, threads_per_job=1,
-                      log_name="demo_train.log", time_name="demo_train_time.json")
+                      log_name="demo_train.log", time_name="demo_train_time.json", on_finish=on_finish)
 
 
 # ----------------------------------------------------------------------------------------------
-def evaluate_all(out: Path, args: argparse.Namespace) -> dict[str, dict]:
-    from .eval import compare
-    from .eval.policies import HandoverFactory
-    from .experiments import read_json
+CHECKS = ("rollout", "handover")  # from the start; the expert does the first grasp, then the policy
 
-    ckpts = {name: out / "runs" / name / "final" for name in RUNS}
-    results: dict[str, dict] = {}
-    checks = {
-        "rollout": [str(ckpts[n]) for n in RUNS],
-        "handover": [HandoverFactory(ckpts[n], until_phase=HANDOVER_PHASE) for n in RUNS],
-    }
-    for i, (check, policies) in enumerate(checks.items()):
-        eval_dir = out / "eval" / check
-        cached = eval_dir / "comparison.json"
-        if cached.is_file():
-            print(f"[3/4] {check}: reusing {cached}")
-        else:
-            print(f"[3/4] evaluating ({check}): {args.eval_episodes} episodes per policy, same seeds")
-            compare(policies, TASK, episodes=args.eval_episodes, seed=10_000 + args.seed, out_dir=eval_dir,
-                    names=list(RUNS), videos=1 if check == "rollout" else 0, workers=2, progress=True)
-        results[check] = read_json(cached)
-    return results
+
+def eval_policy(out: Path, name: str, episodes: int, seed: int, workers: int, progress: bool = True,
+                threads: int | None = None) -> None:
+    """Both checks for one trained policy, on seeds ``seed .. seed + episodes - 1``; a check whose
+    ``results.json`` already holds these seeds (and is newer than the checkpoint) is skipped."""
+    from .eval import evaluate
+    from .eval.policies import HandoverFactory
+    from .experiments import evaluated
+
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+    ckpt = out / "runs" / name / "final"
+    seeds = list(range(seed, seed + episodes))
+    for check in CHECKS:
+        check_dir = out / "eval" / check / name
+        if evaluated(check_dir / "results.json", ckpt, seeds):
+            continue
+        policy = str(ckpt) if check == "rollout" else HandoverFactory(ckpt, until_phase=HANDOVER_PHASE)
+        evaluate(policy, TASK, episodes=episodes, seed=seed, out_dir=check_dir, policy_name=name,
+                 videos=1 if check == "rollout" else 0, workers=workers, progress=progress)
+
+
+class PipelinedEvaluation:
+    """Evaluates a policy as soon as it is trained, on the core its training freed, while the other
+    policy still trains (a spawned process, one thread); the rest is evaluated after training with
+    every core. Then one comparison per check is written from the stored results (same seeds)."""
+
+    def __init__(self, out: Path, args: argparse.Namespace):
+        self.out, self.args = out, args
+        self.seed = 10_000 + args.seed
+        self.trained: list[str] = []
+        self.background: dict[str, Any] = {}
+
+    def on_trained(self, run: Any) -> None:
+        self.trained.append(run.name)
+        if len(self.trained) < len(RUNS):  # the other policy is still training: use the freed core
+            import multiprocessing
+
+            print(f"[3/4] evaluating {run.name} in the background while the other policy trains")
+            proc = multiprocessing.get_context("spawn").Process(
+                target=eval_policy, args=(self.out, run.name, self.args.eval_episodes, self.seed, 1, False, 1),
+                name=f"eval-{run.name}")
+            proc.start()
+            self.background[run.name] = proc
+
+    def finish(self) -> dict[str, dict]:
+        from .eval import write_comparison
+        from .eval.results import StoredResult
+        from .experiments import read_json
+
+        for name in RUNS:
+            if name in self.background:
+                continue
+            busy = any(p.is_alive() for p in self.background.values())
+            print(f"[3/4] evaluating {name}: {self.args.eval_episodes} episodes per check "
+                  f"({', '.join(CHECKS)}), seeds {self.seed}..{self.seed + self.args.eval_episodes - 1}")
+            eval_policy(self.out, name, self.args.eval_episodes, self.seed, workers=1 if busy else 2)
+        for name, proc in self.background.items():
+            proc.join()
+            if proc.exitcode != 0:
+                raise RuntimeError(f"the background evaluation of {name} failed (exit {proc.exitcode}); "
+                                   f"its output is above; rerun the demo to retry it")
+        results = {}
+        for check in CHECKS:
+            eval_dir = self.out / "eval" / check
+            write_comparison([StoredResult.load(eval_dir / n / "results.json") for n in RUNS], eval_dir)
+            results[check] = read_json(eval_dir / "comparison.json")
+        return results
 
 
 def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wall: float,

@@ -16,7 +16,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,6 +50,14 @@ def launch(cmd: list[str], log: Any, env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
+def evaluated(path: Path, ckpt: Path, seeds: list[int]) -> bool:
+    """An evaluation is done when its results.json has these seeds and is newer than the checkpoint."""
+    data = read_json(path)
+    weights = Path(ckpt) / "model.safetensors"
+    return bool(data) and data.get("seeds") == seeds and (not weights.is_file()
+                                                         or path.stat().st_mtime >= weights.stat().st_mtime)
+
+
 def is_trained(run_dir: Path) -> bool:
     return (Path(run_dir) / "final" / "model.safetensors").is_file()
 
@@ -57,13 +65,16 @@ def is_trained(run_dir: Path) -> bool:
 def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Sequence[str] = (),
                extra: Sequence[str] = (), jobs: int = 2, threads_per_job: int | None = 1,
                log_name: str = "train.log", time_name: str = "train_time.json",
-               check_settings: bool = False) -> dict[str, float]:
+               check_settings: bool = False,
+               on_finish: Callable[[TrainRun], None] | None = None) -> dict[str, float]:
     """Train ``runs`` (at most ``jobs`` processes at once); returns ``{name: train wall seconds}``.
 
     Each process gets ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` = ``threads_per_job`` (None: left
     as they are) and writes its output to ``<run_dir>/<log_name>``; its wall time goes to
     ``<run_dir>/<time_name>``. With ``check_settings``, that json also records the overrides, and
     reusing a finished run trained with other ones raises (instead of mixing two settings).
+    ``on_finish(run)`` is called as soon as a run is trained (or found trained), while the others
+    may still be running: e.g. to start evaluating it on the core it frees.
     """
     from tqdm import tqdm
 
@@ -80,6 +91,8 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
                     "use --fresh or another --out to train it again")
             timings[run.name] = saved.get("seconds", float("nan"))
             print(f"  {run.name}: reusing {run.run_dir / 'final'}")
+            if on_finish is not None:
+                on_finish(run)
             continue
         queue.append((run, cmd))
     if not queue:
@@ -123,6 +136,8 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
                 free_slots.sort()
                 if total is not None:
                     total.update(1)
+                if on_finish is not None:
+                    on_finish(run)
     finally:
         for _run, _cmd, proc, _t0, log, bar, _slot in running.values():  # after a failure: stop the others
             if proc.poll() is None:

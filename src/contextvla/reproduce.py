@@ -34,6 +34,7 @@ from typing import Any
 from .experiments import (
     TrainRun,
     TrainRunError,
+    evaluated,
     plot_training_curves,
     rate_cell,
     read_json,
@@ -307,21 +308,14 @@ def _eval_seeds(args: argparse.Namespace, budget: Budget) -> list[int]:
     return [EVAL_SEED + args.seed + i for i in range(budget.eval_episodes)]
 
 
-def _evaluated(path: Path, ckpt: Path, seeds: list[int]) -> bool:
-    """A run's evaluation is done when its results.json has these seeds and is newer than its checkpoint."""
-    data = read_json(path)
-    weights = ckpt / "model.safetensors"
-    return bool(data) and data.get("seeds") == seeds and (not weights.is_file()
-                                                         or path.stat().st_mtime >= weights.stat().st_mtime)
-
-
 def evaluate_task(out: Path, task: str, names: list[str], budget: Budget, args: argparse.Namespace) -> None:
     """Evaluate the runs of ``task`` not yet evaluated on these seeds; rewrite the task's comparison files."""
     from .eval import compare, write_comparison
+    from .eval.results import StoredResult
 
     eval_dir, seeds = out / "eval" / task, _eval_seeds(args, budget)
     ckpts = {n: out / "runs" / task / n / "final" for n in names}
-    todo = [n for n in names if not _evaluated(eval_dir / n / "results.json", ckpts[n], seeds)]
+    todo = [n for n in names if not evaluated(eval_dir / n / "results.json", ckpts[n], seeds)]
     for n in names:
         if n not in todo:
             print(f"  eval {n}: reusing {eval_dir / n / 'results.json'}")
@@ -357,35 +351,6 @@ def _eval_threads(budget: Budget):
         yield
     finally:
         torch.set_num_threads(before)
-
-
-@dataclass
-class StoredResult:
-    """An evaluation read back from its ``results.json``: what :func:`contextvla.eval.write_comparison` reads."""
-
-    data: dict
-
-    KEYS = ("task", "policy", "episodes", "seeds", "success", "partial_success", "mean_length", "latency_ms",
-            "replan_latency_ms", "wall_s")
-
-    @property
-    def policy(self) -> str:
-        return self.data["policy"]
-
-    @property
-    def task(self) -> str:
-        return self.data["task"]
-
-    @property
-    def episodes(self) -> list[dict]:
-        return self.data.get("per_episode", [])
-
-    @property
-    def successes(self) -> list[bool]:
-        return [bool(e["success"]) for e in self.episodes]
-
-    def summary(self) -> dict:
-        return {k: self.data.get(k) for k in self.KEYS}
 
 
 # ----------------------------------------------------------------------------------------------

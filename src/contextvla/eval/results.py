@@ -152,3 +152,38 @@ def env_description(env: Any) -> dict[str, Any]:
     if callable(extra):
         d.update(extra())
     return d
+
+
+@dataclass
+class StoredResult:
+    """An evaluation read back from its ``results.json``: what :func:`contextvla.eval.write_comparison`
+    reads (``policy``, ``task``, ``episodes``, ``successes``, ``summary()``), so a comparison can be
+    built from evaluations that ran at different times or in different processes."""
+
+    data: dict
+
+    KEYS = ("task", "policy", "episodes", "seeds", "success", "partial_success", "mean_length", "latency_ms",
+            "replan_latency_ms", "wall_s")
+
+    @property
+    def policy(self) -> str:
+        return self.data["policy"]
+
+    @property
+    def task(self) -> str:
+        return self.data["task"]
+
+    @property
+    def episodes(self) -> list[dict]:
+        return self.data.get("per_episode", [])
+
+    @property
+    def successes(self) -> list[bool]:
+        return [bool(e["success"]) for e in self.episodes]
+
+    def summary(self) -> dict:
+        return {k: self.data.get(k) for k in self.KEYS}
+
+    @classmethod
+    def load(cls, path: str | Path) -> "StoredResult":
+        return cls(json.loads(Path(path).read_text()))
