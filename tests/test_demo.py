@@ -24,8 +24,9 @@ def tiny_demo(tmp_path, monkeypatch):
 
 def test_demo_end_to_end_then_resumes(tiny_demo, capsys):
     out, argv = tiny_demo
-    assert main(argv) == 0
+    assert main([*argv, "--jobs", "2", "--threads", "1"]) == 0
     text = capsys.readouterr().out
+    assert "side by side (1 CPU thread(s) each)" in text
     assert "evaluating contextvla in the background" in text  # trained first: evaluated while single trained
     assert "total wall time" in text
     summary = json.loads((out / "summary.json").read_text())
@@ -57,7 +58,8 @@ def test_demo_end_to_end_then_resumes(tiny_demo, capsys):
     weights = out / "runs" / "single" / "final" / "model.safetensors"
     weights.touch()
     assert main(argv) == 0
-    capsys.readouterr()
+    text = capsys.readouterr().out
+    assert "in the background" not in text  # one after the other: nothing to overlap with
     assert stale.stat().st_mtime > stamps[stale]
     kept = out / "eval" / "rollout" / "contextvla" / "results.json"
     assert kept.stat().st_mtime == stamps[kept]

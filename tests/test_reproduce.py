@@ -184,7 +184,7 @@ def test_demo_trains_through_the_shared_orchestration(tmp_path, fake_trainer, ca
     from contextvla import demo
 
     launched, *_ = fake_trainer
-    args = argparse.Namespace(steps=3, batch_size=8, seed=1, overrides=["policy.compress_layer=1"])
+    args = argparse.Namespace(steps=3, batch_size=8, seed=1, jobs=2, threads=1, overrides=["policy.compress_layer=1"])
     timings = demo.train_both(tmp_path / "data", tmp_path / "runs", args)
     assert set(timings) == set(demo.RUNS)
     for (name, extra), x in zip(demo.RUNS.items(), launched):

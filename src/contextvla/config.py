@@ -410,19 +410,23 @@ def _small() -> dict[str, Any]:
 
 
 def _demo() -> dict[str, Any]:
-    # The quickstart policy (~0.7M parameters): small enough that two policies train in parallel on
-    # 2 CPU cores in minutes. 64 px images with 16 px patches, 4 backbone blocks (n = 2), word tokens.
+    # The quickstart policy (~1M parameters): trains in minutes on 2 CPU cores. 64 px images with
+    # 16 px patches, 4 backbone blocks (n = 2), word tokens, 4 frames at stride 4 (0.6 s of history).
+    # Measured on pnp-twice (120 demos, 3000 steps, batch 32, 20 episodes): a vision tower of width
+    # 64 / 1 layer reached B in 12/20 and finished 9/20 (its failures: the first grasp); width 128 /
+    # 2 layers (this preset) 20/20 and 19/20, with the handover check at 19/20.
     return dict(
         backbone=dict(
-            vision=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2, patch_size=16),
+            vision=dict(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=2,
+                        patch_size=16),
             text=dict(hidden_size=96, intermediate_size=192, num_hidden_layers=4, num_attention_heads=2,
                       num_key_value_heads=1, head_dim=48),
             vocab_size=1024,
         ),
         expert=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=4, num_attention_heads=2,
                     num_key_value_heads=1, head_dim=48),
-        num_frames=8,
-        frame_stride=2,
+        num_frames=4,
+        frame_stride=4,
         compress_layer=2,
         cameras=["front", "wrist"],
         image_size=[64, 64],

@@ -3,11 +3,12 @@
 What it does, on a CPU, from nothing:
 
 1. generates scripted demonstrations of ``pnp-twice`` (LeRobot v3 dataset, reused if present);
-2. trains two ``demo``-preset policies with identical settings side by side (one process and one
-   CPU thread each): ContextVLA (8 frames at stride 2, context token at block 2) and
-   single-frame (mode ``single``);
+2. trains two ``demo``-preset policies with identical settings, one after the other with every
+   core (``--jobs 2``: side by side): ContextVLA (4 frames at stride 4, context token at block 2)
+   and single-frame (mode ``single``);
 3. evaluates both on the same seeds, and again with the handover check (the scripted expert does
    the first grasp, then the policy: a memoryless policy cannot know where the cube came from);
+   with ``--jobs 2`` the first policy trained is evaluated while the other still trains;
 4. prints one table (success, partial success, latency per policy call, train time) and writes
    ``summary.json``/``summary.md``, bar charts, the two training curves and one rollout mp4 per
    policy into ``--out``.
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -34,10 +36,15 @@ RUNS = {"contextvla": ["policy.mode=contextvla"], "single": ["policy.mode=single
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output directory")
     p.add_argument("--episodes", type=int, default=120, help="demonstrations to generate")
-    p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
+    p.add_argument("--steps", type=int, default=2500, help="training steps per policy")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes per policy and check")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=1,
+                   help="policies trained at once (default 1: one after the other with every core, measured "
+                        "faster on 2 cores than 2 side by side with 1 thread each)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per training process (default: CPU cores / jobs)")
     p.add_argument("--fresh", action="store_true", help="delete --out first")
     p.add_argument("--quick", action="store_true", help="only the core API on the tiny preset (seconds)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -81,12 +88,21 @@ def train_both(data: Path, runs: Path, args: argparse.Namespace,
     ``on_finish(run)`` is called as soon as one of them is trained."""
     from .experiments import TrainRun, train_runs
 
-    print("[2/4] training ContextVLA and single-frame side by side (1 CPU thread each)")
+    jobs = getattr(args, "jobs", 1)
+    threads = training_threads(args)
+    how = "side by side" if jobs > 1 else "one after the other"
+    print(f"[2/4] training ContextVLA and single-frame {how} ({threads} CPU thread(s) each)")
     return train_runs([TrainRun(name, data, runs / name, extra) for name, extra in RUNS.items()],
                       preset="cpu-demo", steps=args.steps,
                       common=[f"batch_size={args.batch_size}", f"seed={args.seed}", "overwrite=true"],
-                      extra=args.overrides, jobs=2, threads_per_job=1,
+                      extra=args.overrides, jobs=jobs, threads_per_job=threads,
                       log_name="demo_train.log", time_name="demo_train_time.json", on_finish=on_finish)
+
+
+def training_threads(args: argparse.Namespace) -> int:
+    if getattr(args, "threads", None):
+        return int(args.threads)
+    return max(1, (os.cpu_count() or 1) // max(1, getattr(args, "jobs", 1)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -129,7 +145,7 @@ class PipelinedEvaluation:
 
     def on_trained(self, run: Any) -> None:
         self.trained.append(run.name)
-        if len(self.trained) < len(RUNS):  # the other policy is still training: use the freed core
+        if self.args.jobs > 1 and len(self.trained) < len(RUNS):  # the other still trains: use the freed core
             import multiprocessing
 
             print(f"[3/4] evaluating {run.name} in the background while the other policy trains")
@@ -148,9 +164,10 @@ class PipelinedEvaluation:
             if name in self.background:
                 continue
             busy = any(p.is_alive() for p in self.background.values())
+            workers = 1 if busy else max(1, min(os.cpu_count() or 1, 8, self.args.eval_episodes))
             print(f"[3/4] evaluating {name}: {self.args.eval_episodes} episodes per check "
                   f"({', '.join(CHECKS)}), seeds {self.seed}..{self.seed + self.args.eval_episodes - 1}")
-            eval_policy(self.out, name, self.args.eval_episodes, self.seed, workers=1 if busy else 2)
+            eval_policy(self.out, name, self.args.eval_episodes, self.seed, workers=workers)
         for name, proc in self.background.items():
             proc.join()
             if proc.exitcode != 0:

@@ -93,21 +93,21 @@ def _cpu_small() -> dict[str, Any]:
 
 
 def _cpu_demo() -> dict[str, Any]:
-    # The quickstart: the ~0.7M-parameter `demo` policy, one CPU thread per run so that two runs
-    # (ContextVLA and single-frame) train side by side on 2 cores.
+    # The quickstart: the ~1M-parameter `demo` policy on a CPU. Threads come from the environment
+    # (OMP_NUM_THREADS; `contextvla demo` sets it); frames are decoded once and kept in memory
+    # (120 demos at 64 px, 2 cameras: ~0.9 GB), so the loader runs in the training process.
     return dict(
         policy_preset="demo",
-        steps=3000,
+        steps=2500,
         batch_size=32,
         grad_clip_norm=1.0,
         precision="fp32",
         device="cpu",
-        num_threads=1,
         optimizer=dict(name="adamw", lr=1e-3, betas=[0.9, 0.95], weight_decay=1e-4),
         scheduler=dict(name="cosine", warmup_steps=200, min_lr_ratio=0.05),
         checkpoint=dict(every=1000, keep_last=1),
         logging=dict(every=25),
-        dataset=dict(num_workers=1),
+        dataset=dict(num_workers=0, cache_frames=True),
     )
 
 
