@@ -224,3 +224,25 @@ def test_checkpoint_policy_through_the_harness(tmp_path, tiny_config):
     # chunks of n_action_steps=4 over 9 steps: 3 chunk computations per episode
     assert len(r1.replan_latencies_ms) == 6 and len(r1.latencies_ms) == 18
     assert r1.summary()["replan_latency_ms"]["median_ms"] > r1.summary()["latency_ms"]["median_ms"]
+
+
+def test_streaming_checkpoint_gives_the_same_episodes(tmp_path, tiny_config):
+    from contextvla.eval import load_policy
+    from contextvla.inference import StreamingPolicy
+    from contextvla.policy import ContextVLAPolicy
+
+    torch.manual_seed(0)
+    ContextVLAPolicy(tiny_config, load_backbone_weights=False).save_pretrained(tmp_path / "ckpt")
+    env = LineEnv(image_size=32, max_episode_steps=9, action_dim=tiny_config.action_dim,
+                  state_dim=tiny_config.state_dim)
+    plain, _ = load_policy(str(tmp_path / "ckpt"), env=env)
+    cached, name = load_policy(str(tmp_path / "ckpt"), env=env, streaming=True)
+    assert isinstance(cached, StreamingPolicy) and name == "ckpt"
+    r_plain = evaluate(plain, env, episodes=2, seed=3, progress=False)
+    r_cached = evaluate(cached, env, episodes=2, seed=3, progress=False)
+    assert [e.length for e in r_cached.episodes] == [e.length for e in r_plain.episodes]
+    np.testing.assert_allclose([e.reward for e in r_cached.episodes], [e.reward for e in r_plain.episodes],
+                               rtol=0, atol=1e-4)
+    assert len(r_cached.replan_latencies_ms) == len(r_plain.replan_latencies_ms) == 6  # chunks detected
+    with pytest.raises(ValueError, match="streaming applies to checkpoint policies"):
+        load_policy("random", env=env, streaming=True)

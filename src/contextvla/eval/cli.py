@@ -64,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resize", action="store_true", help="resize env images to the policy's image size")
     p.add_argument("--device", default=None, help="torch device for checkpoints (default cpu)")
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel processes (default 1)")
+    p.add_argument("--streaming", action="store_true",
+                   help="run checkpoints through the cross-step cache (StreamingPolicy), as deployed: same "
+                        "actions, deployment latency")
     p.add_argument("--no-check", action="store_true", help="skip the env/policy convention checks")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -81,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     common = dict(episodes=args.episodes, seed=args.seed, videos=args.videos, video_cameras=args.video_cameras,
                   max_steps=args.max_steps, progress=not args.no_progress, check=not args.no_check,
-                  camera_map=args.camera_map, resize=args.resize, policy_kwargs=dict(args.policy_arg or []),
+                  camera_map=args.camera_map, resize=args.resize,
+                  policy_kwargs=dict(args.policy_arg or []) | ({"streaming": True} if args.streaming else {}),
                   device=args.device, workers=args.workers)
     try:
         if len(args.policy) == 1:

@@ -126,14 +126,13 @@ class HandoverPolicy:
 class HandoverFactory:
     """A picklable ``(env) -> HandoverPolicy`` for a checkpoint (for ``evaluate(..., workers > 1)``)."""
 
-    def __init__(self, checkpoint: str | Path, until_phase: str = "carry_to_b"):
+    def __init__(self, checkpoint: str | Path, until_phase: str = "carry_to_b", streaming: bool = False):
         self.checkpoint = str(checkpoint)
         self.until_phase = until_phase
+        self.streaming = bool(streaming)
 
     def __call__(self, env: Any) -> HandoverPolicy:
-        from contextvla.policy import ContextVLAPolicy
-
-        policy = ContextVLAPolicy.from_pretrained(self.checkpoint).eval()
+        policy, _ = load_policy(self.checkpoint, env, streaming=self.streaming)
         return HandoverPolicy(policy, env, until_phase=self.until_phase)
 
 
@@ -277,7 +276,7 @@ class LastFrameNearestNeighbour:
                    n_action_steps=n_action_steps, conventions=meta.conventions, source=str(root))
 
 
-def load_policy(spec: str, env: Any = None, device: str | torch.device | None = None,
+def load_policy(spec: str, env: Any = None, device: str | torch.device | None = None, streaming: bool = False,
                 **kwargs: Any) -> tuple[Any, str]:
     """(policy, display name) for a spec string.
 
@@ -288,7 +287,12 @@ def load_policy(spec: str, env: Any = None, device: str | torch.device | None = 
 
     ``kwargs``: options of :meth:`LastFrameNearestNeighbour.from_dataset` for ``nn:`` (``use_state``,
     ``chunk``, ``n_action_steps``, ...), config overrides for a checkpoint (``n_action_steps=1``, ...).
+    ``streaming=True`` (checkpoints only) wraps the policy in
+    :class:`~contextvla.inference.StreamingPolicy`: the past frames' work is cached across control
+    steps as in deployment, so the measured latency is the deployed one (same actions).
     """
+    if streaming and (spec in ("random", "expert") or spec.startswith("nn:")):
+        raise ValueError(f"streaming applies to checkpoint policies; {spec!r} is not a checkpoint")
     if spec in ("random", "expert") and kwargs:
         raise ValueError(f"policy {spec!r} takes no options (got {sorted(kwargs)})")
     if spec == "random":
@@ -309,4 +313,8 @@ def load_policy(spec: str, env: Any = None, device: str | torch.device | None = 
 
     policy = ContextVLAPolicy.from_pretrained(path, map_location=device or "cpu", **kwargs)
     policy.eval()
+    if streaming:
+        from contextvla.inference.streaming import StreamingPolicy
+
+        return StreamingPolicy(policy), path.name
     return policy, path.name
