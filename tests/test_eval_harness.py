@@ -208,15 +208,23 @@ def test_parallel_workers_match_serial(tmp_path):
     assert json.loads((tmp_path / "results.json").read_text())["policy_info"]["workers"] == 2
 
 
-def test_checkpoint_policy_through_the_harness(tmp_path, tiny_config):
-    from contextvla.eval import load_policy
+@pytest.fixture
+def tiny_checkpoint(tmp_path, tiny_config):
+    """(checkpoint dir of a random tiny policy, a LineEnv of 9 steps that fits it)."""
     from contextvla.policy import ContextVLAPolicy
 
     torch.manual_seed(0)
     ContextVLAPolicy(tiny_config, load_backbone_weights=False).save_pretrained(tmp_path / "ckpt")
     env = LineEnv(image_size=32, max_episode_steps=9, action_dim=tiny_config.action_dim,
                   state_dim=tiny_config.state_dim)
-    policy, name = load_policy(str(tmp_path / "ckpt"), env=env)
+    return str(tmp_path / "ckpt"), env
+
+
+def test_checkpoint_policy_through_the_harness(tiny_checkpoint):
+    from contextvla.eval import load_policy
+
+    ckpt, env = tiny_checkpoint
+    policy, name = load_policy(ckpt, env=env)
     assert name == "ckpt"
     r1 = evaluate(policy, env, episodes=2, progress=False)
     r2 = evaluate(policy, env, episodes=2, progress=False)
@@ -226,17 +234,13 @@ def test_checkpoint_policy_through_the_harness(tmp_path, tiny_config):
     assert r1.summary()["replan_latency_ms"]["median_ms"] > r1.summary()["latency_ms"]["median_ms"]
 
 
-def test_streaming_checkpoint_gives_the_same_episodes(tmp_path, tiny_config):
+def test_streaming_checkpoint_gives_the_same_episodes(tiny_checkpoint):
     from contextvla.eval import load_policy
     from contextvla.inference import StreamingPolicy
-    from contextvla.policy import ContextVLAPolicy
 
-    torch.manual_seed(0)
-    ContextVLAPolicy(tiny_config, load_backbone_weights=False).save_pretrained(tmp_path / "ckpt")
-    env = LineEnv(image_size=32, max_episode_steps=9, action_dim=tiny_config.action_dim,
-                  state_dim=tiny_config.state_dim)
-    plain, _ = load_policy(str(tmp_path / "ckpt"), env=env)
-    cached, name = load_policy(str(tmp_path / "ckpt"), env=env, streaming=True)
+    ckpt, env = tiny_checkpoint
+    plain, _ = load_policy(ckpt, env=env)
+    cached, name = load_policy(ckpt, env=env, streaming=True)
     assert isinstance(cached, StreamingPolicy) and name == "ckpt"
     r_plain = evaluate(plain, env, episodes=2, seed=3, progress=False)
     r_cached = evaluate(cached, env, episodes=2, seed=3, progress=False)
