@@ -8,7 +8,8 @@ key mapping: ``serve/mapping.py``.
 """
 
 from .mapping import ObservationError, ObservationMapping, convert_observation
-from .server import DEFAULT_MAX_MESSAGE_BYTES, PolicyServer, Session, packb, unpackb
+from .server import DEFAULT_MAX_MESSAGE_BYTES, PolicyServer, Session
+from .wire import packb, unpackb
 
 __all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "ObservationError", "ObservationMapping", "PolicyServer", "Session",
            "convert_observation", "packb", "unpackb"]

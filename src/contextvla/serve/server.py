@@ -20,7 +20,7 @@ Protocol (what ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` s
 
 msgpack-numpy: an array is the map ``{b"__ndarray__": True, b"data": raw bytes, b"dtype":
 numpy dtype str, b"shape": list}``, a numpy scalar ``{b"__npgeneric__": True, b"data", b"dtype"}``
-(openpi's encoding). The server refuses object/void dtypes (their bytes would be pointers).
+(openpi's encoding, in ``serve/wire.py``). The server refuses object/void dtypes (their bytes would be pointers).
 
 Errors. A message that cannot be used (not msgpack, not a dict, missing camera / state /
 prompt, wrong image shape or dtype, NaN state, ...) gets an error reply naming the key and the
@@ -80,67 +80,16 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-import msgpack
 import numpy as np
 import torch
 
 from ..history import FrameHistory
 from .mapping import IMAGE_KEY, ObservationError, ObservationMapping, convert_observation, flatten
+from .wire import packb, unpackb
 
 logger = logging.getLogger("contextvla.serve")
 
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
-
-
-# ----------------------------------------------------------------------------------------------
-# msgpack-numpy (openpi's wire format)
-# ----------------------------------------------------------------------------------------------
-def _pack_default(obj: Any) -> Any:
-    if isinstance(obj, torch.Tensor):
-        obj = obj.detach().cpu().numpy()
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "OVc":
-            raise TypeError(f"cannot send dtype {obj.dtype}")
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
-    if isinstance(obj, np.generic):
-        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
-    raise TypeError(f"cannot serialize {type(obj).__name__}")
-
-
-def _unpack_hook(obj: dict) -> Any:
-    if b"__ndarray__" in obj:
-        try:
-            dtype = np.dtype(obj[b"dtype"])
-            shape = tuple(int(s) for s in obj[b"shape"])
-            data = obj[b"data"]
-        except (KeyError, TypeError, ValueError) as e:
-            raise ObservationError(f"malformed msgpack-numpy array ({e})") from None
-        if dtype.kind in "OV" or dtype.hasobject:
-            raise ObservationError(f"array dtype {dtype} is not accepted")
-        if any(s < 0 for s in shape) or not isinstance(data, (bytes, bytearray)):
-            raise ObservationError(f"malformed msgpack-numpy array (shape {shape})")
-        need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        if need != len(data):
-            raise ObservationError(f"msgpack-numpy array: shape {shape} x {dtype} needs {need} bytes, got {len(data)}")
-        return np.frombuffer(data, dtype=dtype).reshape(shape)
-    if b"__npgeneric__" in obj:
-        try:
-            dtype = np.dtype(obj[b"dtype"])
-            if dtype.kind in "OV":
-                raise ValueError(f"dtype {dtype}")
-            return dtype.type(obj[b"data"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ObservationError(f"malformed msgpack-numpy scalar ({e})") from None
-    return obj
-
-
-def packb(obj: Any) -> bytes:
-    return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
-
-
-def unpackb(data: bytes) -> Any:
-    return msgpack.unpackb(data, object_hook=_unpack_hook, raw=False, strict_map_key=False)
 
 
 # ----------------------------------------------------------------------------------------------
