@@ -4,6 +4,7 @@ training orchestration of `contextvla.experiments` (parallel subprocesses, resum
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -178,6 +179,39 @@ def test_train_runs_failure_names_the_run_and_stops_the_others(tmp_path, fake_tr
         train_runs(runs, preset="tiny", steps=3, jobs=2)
     assert "boom: the loss exploded" in str(e.value)
     assert not (tmp_path / "slow" / "final").exists()  # terminated, not left running
+
+
+def test_reproduce_shares_the_job_slots_across_tasks_and_evaluates_each_task_when_it_is_done(
+        tmp_path, fake_trainer, capsys):
+    """A core freed by one task starts the next task's runs; a task is evaluated once, when its last run ends."""
+    launched, alive, monkeypatch = fake_trainer
+    real = experiments.launch
+    events = []
+
+    def launch(cmd, log, env):  # clench/single is slow; every other run is quick
+        out = next(a.split("=", 1)[1] for a in cmd if a.startswith("output_dir="))
+        events.append(("train", "/".join(Path(out).parts[-2:])))
+        return real(cmd, log, env, sleep="2.0" if out.endswith("clench/single") else "0.2")
+
+    monkeypatch.setattr(experiments, "launch", launch)
+    monkeypatch.setattr(reproduce, "ensure_dataset", lambda task, path, *a: events.append(("data", task)) or path)
+    monkeypatch.setattr(reproduce, "evaluate_task", lambda out, task, names, *a: events.append(("eval", task, names)))
+    argv = ["reproduce", "--tasks", "clench,pick-place", "--only", "single,contextvla", "--jobs", "2",
+            "--out", str(tmp_path / "rep")]
+    assert main(argv) == 0
+    assert events[:2] == [("data", "clench"), ("data", "pick-place")]  # every dataset before any training
+    trains = [e[1] for e in events if e[0] == "train"]
+    assert trains == ["clench/single", "clench/contextvla", "pick-place/single", "pick-place/contextvla"]
+    assert max(alive) <= 1  # two processes at most
+    # pick-place trained on the slot clench/contextvla freed and was evaluated while clench/single still ran
+    assert [e for e in events if e[0] == "eval"] == [("eval", "pick-place", ["single", "contextvla"]),
+                                                     ("eval", "clench", ["single", "contextvla"])]
+    assert events.index(("eval", "pick-place", ["single", "contextvla"])) < len(events) - 1
+    assert "training clench/single" not in capsys.readouterr().err
+    # resumed: nothing trains again, each task is evaluated (reused) once more
+    events.clear()
+    assert main(argv) == 0
+    assert [e[0] for e in events] == ["data", "data", "eval", "eval"]
 
 
 def test_demo_trains_through_the_shared_orchestration(tmp_path, fake_trainer, capsys):

@@ -4,10 +4,11 @@ For every built-in task (``pnp-twice``, ``cover-stack``, ``clench``, ``pick-plac
 
 1. generate scripted demonstrations (``out/data/<task>``);
 2. train ``single``, ``full`` (8 frames), ``contextvla`` (8 frames, n=2) and ``drop`` (8 frames,
-   n=2) through ``python -m contextvla train`` subprocesses, ``--jobs`` at a time
+   n=2) through ``python -m contextvla train`` subprocesses, ``--jobs`` at a time across tasks
    (``out/runs/<task>/<run>``); on ``pnp-twice`` also the Table 7 ablation: ContextVLA with 2 / 4
    frames (n=2) and with n=1 / n=4 (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one;
-3. evaluate every run on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``);
+3. as soon as a task's last run is trained (the other job slots go on training), evaluate its runs
+   on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``);
 4. write ``results.md`` (Table 4: methods x tasks; Table 7: the ablation with train time and ms
    per inference call), ``results.json``, ``table4.png``, ``table7.png`` and the training curves.
 
@@ -238,14 +239,12 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        for i, task in enumerate(plan.tasks):
-            runs = [r for r in plan.runs if r.task == task and r.key not in plan.skipped]
-            print(f"[{task} {i + 1}/{len(plan.tasks)}] dataset, {len(runs)} training runs, evaluation")
+        todo = {t: [r for r in plan.runs if r.task == t and r.key not in plan.skipped] for t in plan.tasks}
+        for i, (task, runs) in enumerate(todo.items()):  # datasets first (minutes): then no core waits on one
+            print(f"[{task} {i + 1}/{len(todo)}] dataset for {len(runs)} training run(s)")
             if runs:
                 ensure_dataset(task, out / "data" / task, budget, args.seed)
-                train_task(out, runs, budget, args)
-                evaluate_task(out, task, [r.name for r in runs], budget, args)
-            write_report(out, plan, budget, args, time.perf_counter() - start)
+        train_and_evaluate(out, todo, plan, budget, args, start)
     except (ReproduceError, TrainRunError) as e:
         print(f"contextvla reproduce: error: {e}", file=sys.stderr)
         return 2 if isinstance(e, ReproduceError) else 1
@@ -295,13 +294,32 @@ def _train_run(out: Path, run: Run, budget: Budget, args: argparse.Namespace):
     return train_run, budget.preset, budget.steps, common, args.overrides
 
 
-def train_task(out: Path, runs: list[Run], budget: Budget, args: argparse.Namespace) -> dict[str, float]:
+def train_and_evaluate(out: Path, todo: dict[str, list[Run]], plan: Plan, budget: Budget,
+                       args: argparse.Namespace, start: float) -> dict[str, float]:
+    """Train every run of ``todo`` (task -> runs), ``budget.jobs`` at a time ACROSS tasks, so a core freed
+    at the end of one task starts the next task's runs instead of waiting; a task is evaluated (and the
+    report rewritten) as soon as its last run is trained, while the other job slots keep training."""
     from . import experiments
 
-    specs = [_train_run(out, r, budget, args) for r in runs]
-    _, preset, steps, common, extra = specs[0]
-    return experiments.train_runs([s[0] for s in specs], preset=preset, steps=steps, common=common, extra=extra,
-                                  jobs=budget.jobs, threads_per_job=budget.threads_per_job, check_settings=True)
+    runs = {r.key: r for task_runs in todo.values() for r in task_runs}
+    left = {task: {r.key for r in task_runs} for task, task_runs in todo.items()}
+    specs = []
+    for run in runs.values():
+        train_run, preset, steps, common, extra = _train_run(out, run, budget, args)
+        specs.append(replace(train_run, name=run.key))  # names are unique across tasks ("clench/single")
+
+    def finished(train_run: TrainRun) -> None:
+        task = runs[train_run.name].task
+        left[task].discard(train_run.name)
+        if not left[task]:
+            print(f"[{task}] every run trained: evaluation")
+            evaluate_task(out, task, [r.name for r in todo[task]], budget, args)
+            write_report(out, plan, budget, args, time.perf_counter() - start)
+
+    if not specs:
+        return {}
+    return experiments.train_runs(specs, preset=preset, steps=steps, common=common, extra=extra, jobs=budget.jobs,
+                                  threads_per_job=budget.threads_per_job, check_settings=True, on_finish=finished)
 
 
 def _eval_seeds(args: argparse.Namespace, budget: Budget) -> list[int]:
