@@ -134,6 +134,17 @@ def test_convention_mismatch_raises(field, value):
         check_conventions(CONVENTIONS, {field: value})
 
 
+def test_an_env_fps_dataset_label_matches_and_nothing_else_does():
+    """LIBERO: 20 Hz data labelled 10 fps by LeRobot's datasets; a policy trained on them declares 10."""
+    env = {**CONVENTIONS, "fps_dataset_labels": [10]}
+    check_conventions(env, {"fps": 10, "gripper": "+1=close"})
+    check_conventions(env, {"fps": 20})
+    with pytest.raises(ConventionMismatchError, match=r"fps: env 20 \(or a dataset label \[10.0\]\) vs policy 15"):
+        check_conventions(env, {"fps": 15})
+    with pytest.raises(ConventionMismatchError, match="fps: env 20 vs policy 10"):  # no label, no alias
+        check_conventions(CONVENTIONS, {"fps": 10})
+
+
 def test_conventions_that_agree_pass():
     check_conventions(CONVENTIONS, {"gripper": "+1 = Close", "fps": 20.0, "image_orientation": None})
     conv = ConventionsConfig(image_orientation="upright", gripper="+1=close", action_space="line_delta", fps=20)

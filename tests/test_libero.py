@@ -37,6 +37,10 @@ def test_libero_spatial_adapter(env):
     assert env.cameras == ("front", "wrist") and env.fps == 20.0 and env.max_episode_steps == 220
     assert env.action_space.shape == (7,)
     assert env.conventions["gripper"] == "+1=close" and env.conventions["image_orientation"] == "upright"
+    # a policy trained on LeRobot's LIBERO data (info.json: 10 fps, configs/pi0_libero.yaml) passes the check
+    from contextvla.eval.checks import check_conventions
+
+    check_conventions(env.conventions, {"fps": 10, "gripper": "+1=close", "action_space": "ee_delta_osc"})
     assert env.init_states.shape[0] == 50
     assert "black bowl" in env.task_description
 

@@ -63,19 +63,24 @@ def check_conventions(env_conventions: Mapping[str, Any], policy_conventions: Ma
     """Raise :class:`ConventionMismatchError` where both sides declare a key with different values.
 
     Compared keys: ``image_orientation``, ``gripper``, ``action_space``, ``fps`` (and any other key
-    both declare). Strings compare case- and whitespace-insensitively, fps to 1e-3.
+    both declare). Strings compare case- and whitespace-insensitively, fps to 1e-3. An env may declare
+    ``fps_dataset_labels``: other fps values that datasets recorded at its control rate carry in their
+    metadata (LIBERO: 20 Hz data that LeRobot's LIBERO datasets label 10 fps); a policy declaring one of
+    them matches, since one dataset frame is still one env step.
     """
     problems = []
-    for key in sorted(set(env_conventions) & set(policy_conventions)):
+    labels = [float(x) for x in env_conventions.get("fps_dataset_labels") or ()]
+    for key in sorted(set(env_conventions) & set(policy_conventions) - {"fps_dataset_labels"}):
         e, p = env_conventions[key], policy_conventions[key]
         if e is None or p is None:
             continue
         if key == "fps":
-            same = math.isclose(float(e), float(p), abs_tol=1e-3)
+            same = any(math.isclose(float(x), float(p), abs_tol=1e-3) for x in (float(e), *labels))
         else:
             same = _norm(e) == _norm(p)
         if not same:
-            problems.append(f"{key}: env {e!r} vs policy {p!r}")
+            also = f" (or a dataset label {labels})" if key == "fps" and labels else ""
+            problems.append(f"{key}: env {e!r}{also} vs policy {p!r}")
     if problems:
         raise ConventionMismatchError(
             "the env and the policy disagree on conventions -- " + "; ".join(problems)

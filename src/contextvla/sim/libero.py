@@ -75,6 +75,7 @@ STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_axisangle_x", "eef_axisangle_y", 
 ACTION_NAMES = ["d_x", "d_y", "d_z", "d_ax", "d_ay", "d_az", "gripper"]
 IMAGE_TRANSFORMS = {"rot180": "upright", "flipud": "upright_unmirrored", "none": "rot180"}
 CONTROL_HZ = 20
+DATASET_FPS_LABEL = 10  # what LeRobot's LIBERO datasets declare for the same 20 Hz frames
 
 _LIVE: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
 _ATEXIT = False
@@ -180,6 +181,9 @@ class LiberoEnv(gym.Env):
             "action_names": ACTION_NAMES,
             "state_names": STATE_NAMES,
             "fps": CONTROL_HZ,
+            # LIBERO's demonstrations are recorded at the simulator's 20 Hz, one frame per env step, but
+            # LeRobot's LIBERO datasets (HuggingFaceVLA/libero, physical-intelligence/libero) say 10 fps
+            "fps_dataset_labels": [DATASET_FPS_LABEL],
         }
         bddl = os.path.join(get_libero_path("bddl_files"), self.task.problem_folder, self.task.bddl_file)
         self._raw_cameras = [CAMERAS[c] for c in self.cameras]
