@@ -89,7 +89,7 @@ def load_lerobot():
         register_torchvision_placeholder()
         placeholder = True
     import lerobot
-    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+    from lerobot.datasets import lerobot_dataset
 
     if placeholder:
         lerobot_dataset.decode_video_frames = pyav_decoder
