@@ -29,10 +29,10 @@ def test_plan_covers_every_task_dedups_and_sets_the_method_overrides():
     assert plan.tasks == ["pnp-twice", "cover-stack", "clench", "pick-place"]
     names = {t: [r.name for r in plan.runs if r.task == t] for t in plan.tasks}
     assert names["pnp-twice"] == ["single", "full", "contextvla", "drop", "contextvla-f2", "contextvla-f4",
-                                  "contextvla-n1", "contextvla-n4"]  # 8 frames n=2 trained once
+                                  "contextvla-n1", "contextvla-n3", "contextvla-n4"]  # 8 frames n=2 trained once
     for t in ("cover-stack", "clench", "pick-place"):
         assert names[t] == ["single", "full", "contextvla", "drop"]
-    assert len(plan.runs) == 20 and len({r.key for r in plan.runs}) == 20
+    assert len(plan.runs) == 21 and len({r.key for r in plan.runs}) == 21
     runs = _by_key(plan)
     assert runs["clench/single"] == ("policy.mode=single",)
     assert runs["clench/full"] == ("policy.mode=full", "policy.num_frames=8")
@@ -44,16 +44,17 @@ def test_plan_covers_every_task_dedups_and_sets_the_method_overrides():
     assert runs["pnp-twice/contextvla-n1"] == ("policy.mode=contextvla", "policy.num_frames=8",
                                                "policy.compress_layer=1")
     assert runs["pnp-twice/contextvla-n4"][2] == "policy.compress_layer=4"
-    # Table 7: frames 2/4/8 at n=2, then n=1/2/4 at 8 frames; both 8-frame n=2 rows are the shared run
+    # Table 7: frames 2/4/8 at n=2, then n=1/2/3/4 at 8 frames; both 8-frame n=2 rows are the shared run
     assert plan.ablation == [(2, 2, "contextvla-f2"), (4, 2, "contextvla-f4"), (8, 2, "contextvla"),
-                             (8, 1, "contextvla-n1"), (8, 2, "contextvla"), (8, 4, "contextvla-n4")]
+                             (8, 1, "contextvla-n1"), (8, 2, "contextvla"), (8, 3, "contextvla-n3"),
+                             (8, 4, "contextvla-n4")]
 
 
 def test_tasks_and_only_filters_and_their_errors(capsys):
     plan = build_plan(tasks=["clench,pnp-twice"], only=["drop", "contextvla-f2"])
     assert plan.tasks == ["pnp-twice", "clench"]  # suite order
     assert [r.key for r in plan.runs] == ["pnp-twice/drop", "pnp-twice/contextvla-f2", "clench/drop"]
-    assert [name for *_, name in plan.ablation] == ["contextvla-f2", "", "", "", "", ""]
+    assert [name for *_, name in plan.ablation] == ["contextvla-f2", "", "", "", "", "", ""]
     assert build_plan(tasks=["clench"], only=["single"]).ablation == []
 
     with pytest.raises(ReproduceError, match="valid tasks: pnp-twice, cover-stack, clench, pick-place"):
@@ -282,14 +283,16 @@ def test_tables_are_built_from_the_result_jsons(tmp_path):
     assert rows[3] == "| drop | - | - | - |"
 
     t7 = lines.index("| frames | n | run | success | partial | train time | ms per inference call |")
-    table7 = lines[t7 + 2:t7 + 8]
+    table7 = lines[t7 + 2:t7 + 9]
     assert [tuple(r.split(" | ")[:3]) for r in table7] == [
         ("| 2", "2", "contextvla-f2"), ("| 4", "2", "contextvla-f4"), ("| 8", "2", "contextvla"),
-        ("| 8", "1", "contextvla-n1"), ("| 8", "2", "contextvla"), ("| 8", "4", "contextvla-n4 (not trained: see below)")]
+        ("| 8", "1", "contextvla-n1"), ("| 8", "2", "contextvla"), ("| 8", "3", "contextvla-n3"),
+        ("| 8", "4", "contextvla-n4 (not trained: see below)")]
     assert table7[0] == "| 2 | 2 | contextvla-f2 | 3/10 (30%, CI 10-50) | 5/10 (50%, CI 30-70) | 2.0 min | 10.0 |"
     assert table7[2].endswith("| 5.0 min | 20.0 |")
     assert table7[1] == "| 4 | 2 | contextvla-f4 | - | - | - | - |"
-    assert "| n/a | n/a |" in table7[5]
+    assert table7[5] == "| 8 | 3 | contextvla-n3 | - | - | - | - |"
+    assert "| n/a | n/a |" in table7[6]
     assert "- pnp-twice contextvla-n4: compress_layer=4" in md
     assert "Wall time of this invocation 1.5 min" in md and "clench contextvla 0.008" in md  # McNemar: 8 vs 0 discordant
 

@@ -6,7 +6,8 @@ For every built-in task (``pnp-twice``, ``cover-stack``, ``clench``, ``pick-plac
 2. train ``single``, ``full`` (8 frames), ``contextvla`` (8 frames, n=2) and ``drop`` (8 frames,
    n=2) through ``python -m contextvla train`` subprocesses, ``--jobs`` at a time across tasks
    (``out/runs/<task>/<run>``); on ``pnp-twice`` also the Table 7 ablation: ContextVLA with 2 / 4
-   frames (n=2) and with n=1 / n=4 (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one;
+   frames (n=2) and with n=1 / 3 / 4 (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one; n=3
+   is not in the paper (1, 2, 4 of 18 blocks): it is the deepest n the 4-block ``demo`` policy takes;
 3. as soon as a task's last run is trained (the other job slots go on training), evaluate its runs
    on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``);
 4. write ``results.md`` (Table 4: methods x tasks; Table 7: the ablation with train time and ms
@@ -16,7 +17,7 @@ Every stage is skipped when its output exists (a dataset, a run's ``final/`` che
 evaluation), so an interrupted reproduction resumes where it stopped; ``--fresh`` starts over.
 Settings that contradict finished outputs (another number of demonstrations, other train
 settings) stop with an error instead of mixing the two. A run the budget's policy cannot build
-(n=4 needs more than 4 backbone blocks; the ``demo`` policy has 4) is listed as skipped.
+(n=4 needs more than 4 backbone blocks; the ``demo`` policy has 4) is listed as not trained.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ PARTIAL = {"pnp-twice": "placed on B", "cover-stack": "cube covered", "clench": 
            "pick-place": "cube lifted"}
 METHODS = ("single", "full", "contextvla", "drop")  # Table 4 rows
 ABLATION_TASK = "pnp-twice"
-ABLATION = [(2, 2), (4, 2), (8, 2), (8, 1), (8, 2), (8, 4)]  # Table 7 rows: (frames, n)
+ABLATION = [(2, 2), (4, 2), (8, 2), (8, 1), (8, 2), (8, 3), (8, 4)]  # Table 7 rows: (frames, n)
 EVAL_SEED = 10_000  # evaluation episode i of every policy uses seed EVAL_SEED + --seed + i
 
 
@@ -483,7 +484,7 @@ def markdown(results: dict) -> str:
                   + ", ".join(pvals) + "."]
     if results["ablation"]:
         parts += ["", f"## Table 7: ablation on {ABLATION_TASK}", "",
-                  ("ContextVLA with 2 / 4 / 8 frames (n = 2) and with the context token at block n = 1 / 2 / 4 "
+                  ("ContextVLA with 2 / 4 / 8 frames (n = 2) and with the context token at block n = 1 / 2 / 3 / 4 "
                    "(8 frames); success and partial success with 95% Wilson intervals; train time of the run; "
                    "median ms per inference call (a call that computes a new action chunk)."), "",
                   table7_markdown(results)]
