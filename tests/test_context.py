@@ -89,13 +89,15 @@ def test_padded_frames_are_never_attended_to():
 def test_block_rules_per_mode(tiny_config):
     n = tiny_config.compress_layer
     expect = {"single": ["native"] * 4, "full": ["native"] * 4, "full_causal": ["causal"] * 4,
-              "contextvla": ["causal"] * n + ["native"] * (4 - n), "drop": ["causal"] * n + ["native"] * (4 - n)}
+              "contextvla": ["causal"] * n + ["native"] * (4 - n), "drop": ["causal"] * n + ["native"] * (4 - n),
+              "mem": ["native"] * 4}  # mem: the VLM never sees a past frame (the history is in the vision tower)
     assert set(expect) == set(context.BLOCK_RULES)
     for mode, rules in expect.items():
         cfg = tiny_config.replace(mode=mode)
         assert [context.block_rule(cfg, i) for i in range(cfg.num_layers)] == rules
     cacheable = {m: context.past_is_cacheable(tiny_config.replace(mode=m), "bidirectional") for m in expect}
-    assert cacheable == {"single": True, "full": False, "full_causal": True, "contextvla": True, "drop": True}
+    assert cacheable == {"single": True, "full": False, "full_causal": True, "contextvla": True, "drop": True,
+                         "mem": True}
     assert all(context.past_is_cacheable(tiny_config.replace(mode=m), "causal") for m in expect)
 
 
@@ -249,7 +251,7 @@ def actions(policy, batch, seed=1):
 # without a context token, so the past still reaches the actions through the first n blocks (if it did
 # not, ``drop`` would be ``single`` with extra work). What ``drop`` removes is checked below.
 @pytest.mark.parametrize("mode,invariant", [("single", True), ("drop", False), ("contextvla", False), ("full", False),
-                                            ("full_causal", False)])
+                                            ("full_causal", False), ("mem", False)])
 def test_mode_semantics_oldest_frame(tiny_config, mode, invariant):
     policy = make(tiny_config, mode=mode)
     batch = random_batch(tiny_config)

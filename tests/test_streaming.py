@@ -8,7 +8,7 @@ from contextvla.inference import StreamingPolicy
 
 from helpers import fixed_noise
 
-MODES = ["single", "full", "full_causal", "contextvla", "drop"]
+MODES = ["single", "full", "full_causal", "contextvla", "drop", "mem"]
 STEPS = 12
 
 
@@ -68,7 +68,7 @@ def test_select_action_equals_uncached_policy(tiny_config, mode, background, cap
         assert hits == [False, True, True, True]
 
 
-@pytest.mark.parametrize("mode", ["full_causal", "contextvla"])
+@pytest.mark.parametrize("mode", ["full_causal", "contextvla", "mem"])
 def test_predict_chunk_equals_predict_action_chunk(tiny_config, mode):
     """predict_chunk at expected and unexpected steps, push_observation in between."""
     policy = make(tiny_config, mode)
@@ -176,3 +176,23 @@ def test_dit_head_streams_exactly(tiny_config):
     obs, noise = episode(policy.config, steps=7)
     ref = run_select(policy, obs, noise)
     assert_same(run_select(StreamingPolicy(policy), obs, noise), ref)
+
+
+def test_mem_keeps_per_frame_features_and_prepares_the_vision_past(tiny_config, monkeypatch):
+    """mode="mem": every frame through the first vision layers once; one vision-tower past per call,
+    prepared before the call; the call runs only the current frame through the rest of the tower."""
+    policy = make(tiny_config, "mem")
+    obs, noise = episode(policy.config, batch_size=1)
+    stream = StreamingPolicy(policy)
+    featured, pasts, currents = [], [], []
+    real_feat, real_past, real_cur = context.memory_features, context.memory_past, context.memory_current
+    monkeypatch.setattr(context, "memory_features", lambda bb, cfg, x: featured.append(x.shape[1]) or real_feat(bb, cfg, x))
+    monkeypatch.setattr(context, "memory_past", lambda *a, **k: pasts.append(a[2].shape[1]) or real_past(*a, **k))
+    monkeypatch.setattr(context, "memory_current", lambda bb, cfg, past, f, **k: currents.append(f.shape) or real_cur(bb, cfg, past, f, **k))
+    for t in range(7):
+        stream.select_action(obs[t], noise=noise[t])
+        if stream.timings.get("step") == t and t:
+            assert stream.timings["cache_hit"]
+    assert featured == [1] * 7  # each frame once, alone
+    assert pasts == [3, 3, 3]  # the 3 past frames of the calls at steps 0, 3, 6
+    assert len(currents) == 3 and all(s[0] == 1 for s in currents)

@@ -169,3 +169,29 @@ def test_every_head_trains_through_the_same_switch(dataset, tmp_path, head):
     sample = MultiFrameDataset.for_policy(dataset, policy.config)[0]
     batch = {k: (v[None] if torch.is_tensor(v) else [v]) for k, v in sample.items()}
     assert policy.predict_action_chunk(batch).shape == (1, policy.config.action_horizon, policy.config.action_dim)
+
+
+def test_mem_fine_tunes_from_a_pi0_checkpoint_with_checkpointing(dataset, tmp_path):
+    """mode="mem" through the same trainer: pi0 weights load with no new or missing key, the vision tower's
+    space-time layers train under gradient checkpointing, and the result reloads and predicts."""
+    from test_pretrained import write_pi0
+
+    from contextvla.data import MultiFrameDataset
+
+    write_pi0(tmp_path / "pi0", seed=3)
+    cfg = load_config(preset="tiny", overrides=[
+        f"dataset.path={dataset}", f"output_dir={tmp_path / 'run'}", "batch_size=2", "steps=2",
+        f"init_from=pi0:{tmp_path / 'pi0'}", "policy.mode=mem", "gradient_checkpointing=true",
+        "logging.progress_bar=false"])
+    trainer = Trainer(cfg).setup()
+    assert not trainer.policy.load_report.skipped and trainer.policy.config.mem_temporal_layers == [0, 1]
+    before = trainer.policy.backbone.vision_tower.encoder.layers[0].self_attn.k_proj.weight.detach().clone()
+    result = trainer.train()
+    assert result.step == 2 and result.loss == result.loss
+    policy = ContextVLAPolicy.from_pretrained(result.final_dir).eval()
+    assert policy.config.mode == "mem"
+    assert not torch.equal(policy.backbone.vision_tower.encoder.layers[0].self_attn.k_proj.weight, before)
+    sample = MultiFrameDataset.for_policy(dataset, policy.config)[0]
+    assert sample["observation.images.front"].shape[0] == policy.config.num_frames
+    batch = {k: (v[None] if torch.is_tensor(v) else [v]) for k, v in sample.items()}
+    assert policy.predict_action_chunk(batch).shape == (1, policy.config.action_horizon, policy.config.action_dim)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-MODES = ("single", "full", "full_causal", "contextvla", "drop")  # attention rules per mode: context.BLOCK_RULES
+MODES = ("single", "full", "full_causal", "contextvla", "drop", "mem")  # attention rules per mode: context.BLOCK_RULES
 BACKBONE_FAMILIES = ("paligemma", "qwen2_5_vl")
 ACTION_HEADS = ("flow", "fast", "dit")
 NORM_MODES = ("mean_std", "quantile", "identity")
@@ -126,10 +126,16 @@ class ContextVLAConfig:
         default_factory=lambda: GemmaConfig(hidden_size=1024, intermediate_size=4096)
     )
     # --- the method -------------------------------------------------------------------------
-    mode: str = "contextvla"  # single | full | full_causal | contextvla | drop (see context.py)
+    mode: str = "contextvla"  # single | full | full_causal | contextvla | drop | mem (see context.py)
     num_frames: int = 8  # k + 1 (history + current)
     frame_stride: int = 1  # control steps between two consecutive frames of the window
     compress_layer: int = 2  # n: past frames are pooled into one context token at the input of block n
+    # --- mode="mem": MEM-style video memory in the SigLIP tower (backbones/siglip_memory.py) ----
+    # Vision layer i (0-based) is a space-time layer when (i + 1) % mem_temporal_every == 0. The
+    # reference (LeRobot pi05 ``use_visual_memory``, after MEM) uses 4, with ``memory_frames=6`` and
+    # ``memory_stride=30`` (one second at 30 fps): here ``num_frames`` and ``frame_stride``, shared
+    # with the other modes so that every mode sees the same history window.
+    mem_temporal_every: int = 4
     cameras: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb")
     image_size: tuple[int, int] = (224, 224)  # (height, width)
     # --- robot ------------------------------------------------------------------------------
@@ -185,11 +191,25 @@ class ContextVLAConfig:
     @property
     def past_layers(self) -> int:
         """How many backbone blocks the past frames go through (0 when there are none)."""
-        if self.mode == "single" or self.num_frames == 1:
+        if self.mode in ("single", "mem") or self.num_frames == 1:  # mem: the history stays in the vision tower
             return 0
         if self.mode in ("full", "full_causal"):
             return self.num_layers
         return self.compress_layer
+
+    @property
+    def uses_memory(self) -> bool:
+        """True when the past frames go through the vision tower's space-time layers (``mode="mem"``
+        with a history); the VLM then sees the current frame only, as in ``single``."""
+        return self.mode == "mem" and self.num_frames > 1
+
+    @property
+    def mem_temporal_layers(self) -> list[int]:
+        """The vision layers with temporal attention in ``mode="mem"`` (empty otherwise or with one frame)."""
+        if not self.uses_memory:
+            return []
+        n = self.backbone.vision.num_hidden_layers
+        return [i for i in range(n) if (i + 1) % self.mem_temporal_every == 0]
 
     @property
     def input_frames(self) -> int:
@@ -214,6 +234,7 @@ class ContextVLAConfig:
         if self.frame_stride < 1:
             bad(f"frame_stride={self.frame_stride} must be >= 1")
         self._validate_heads(bad)
+        self._validate_memory(bad)
         if self.mode in ("contextvla", "drop") and not 1 <= self.compress_layer < self.num_layers:
             bad(
                 f"compress_layer={self.compress_layer} must be in [1, {self.num_layers - 1}] "
@@ -252,6 +273,21 @@ class ContextVLAConfig:
                 f"{t.num_hidden_layers}, expert {e.num_attention_heads}/{e.num_key_value_heads}/"
                 f"{e.head_dim}/{e.num_hidden_layers})"
             )
+
+    def _validate_memory(self, bad) -> None:
+        """The mode="mem" fields (``mem_temporal_every`` >= 1 whatever the mode, so a saved config stays valid)."""
+        if not isinstance(self.mem_temporal_every, int) or self.mem_temporal_every < 1:
+            bad(f"mem_temporal_every={self.mem_temporal_every!r} must be an int >= 1")
+        if self.mode != "mem":
+            return
+        if self.backbone.family != "paligemma":
+            bad(f"mode='mem' needs a SigLIP vision tower (backbone.family='paligemma'), got "
+                f"backbone.family={self.backbone.family!r}: Qwen2.5-VL's ViT (window attention over merged "
+                "patches, 2-D RoPE) has no space-time layers here; use mode='contextvla' on Qwen2.5-VL")
+        layers = self.backbone.vision.num_hidden_layers
+        if self.mem_temporal_every > layers:
+            bad(f"mem_temporal_every={self.mem_temporal_every} exceeds the vision tower's {layers} layers: no layer "
+                f"would attend across frames (use 1..{layers}; the reference's 4 is for SigLIP's 27 layers)")
 
     def _validate_heads(self, bad) -> None:
         """The pi0-FAST and DiT fields (checked whatever the head, so a saved config is always valid)."""
@@ -360,6 +396,7 @@ def _tiny() -> dict[str, Any]:
         expert=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=4, num_attention_heads=2,
                     num_key_value_heads=1, head_dim=16),
         num_frames=4,
+        mem_temporal_every=1,  # the 2-layer tower: both layers are space-time layers (the cache holds two)
         cameras=["front", "wrist"],
         image_size=[32, 32],
         state_dim=4,
@@ -395,6 +432,7 @@ def _small() -> dict[str, Any]:
                     num_key_value_heads=1, head_dim=32),
         num_frames=8,
         frame_stride=2,
+        mem_temporal_every=1,  # a 2-layer vision tower: the reference's 4 would give no space-time layer
         cameras=["front", "wrist"],
         image_size=[64, 64],
         state_dim=4,
@@ -436,6 +474,9 @@ def _demo() -> dict[str, Any]:
         num_frames=4,
         frame_stride=4,
         compress_layer=2,
+        # mode="mem": the 2-layer vision tower's both layers attend across frames (the reference's 4 would give
+        # none; 2 would give one, the last, and no temporal mixing among the past frames themselves)
+        mem_temporal_every=1,
         cameras=["front", "wrist"],
         image_size=[64, 64],
         state_dim=4,

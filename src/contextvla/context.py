@@ -36,6 +36,8 @@ attention row is empty).
     full_causal  causal  causal   all frames in every block under the paper's rule (cacheable)
     contextvla   causal  native   the method: the paper changes only blocks < n and the token set
     drop         causal  native   the ablation: as contextvla, the past is discarded at n with no m
+    mem          native  native   the other way (MEM, LeRobot pi05's visual memory): the history stays in
+                                  the vision tower; the VLM sees [current frame, text] exactly as single
 
 So on PaliGemma, from block n on ``m``, the current frame and the text all see each other; on
 Qwen2.5-VL they see what precedes them (``m`` is first). On a natively causal backbone the
@@ -45,6 +47,15 @@ With no valid past (a fully padded history) ``contextvla`` computes exactly what
 ``num_frames=1`` (the same rules, an unattendable ``m``; absolute positions shift by a constant,
 so results agree to float rounding). On a natively causal backbone that is ``single``; on
 PaliGemma it differs from ``single`` in blocks < n, where the current frame does not see the text.
+
+``mem`` (MEM-style video memory): every ``mem_temporal_every``-th SigLIP layer attends across
+frames per patch position, frame-causally (``backbones/siglip_memory.py``); the past frames leave
+the tower after its last such layer, so only the current frame's P tokens per view reach the VLM,
+at the current frame's slots of ``single`` (``past_layers`` is 0: no past frame enters any VLM
+block). Everything after the vision tower is the ``single`` path; with one frame, or a fully
+padded history, ``mem`` computes what ``single`` computes. Its past is cacheable too (the past
+frames never see the current one): ``memory_past`` keeps their keys/values at the space-time
+layers, ``memory_current`` runs the current frame attending to them (``memory_tokens`` = both).
 
 Computation: the past can be cached when, in the blocks it goes through, it never attends to the
 current frame or the text (``past_is_cacheable``: every such block uses ``causal``, or the
@@ -84,6 +95,7 @@ BLOCK_RULES: dict[str, tuple[str, str]] = {
     "full_causal": (CAUSAL,      CAUSAL),
     "contextvla":  (CAUSAL,      NATIVE),
     "drop":        (CAUSAL,      NATIVE),
+    "mem":         (NATIVE,      NATIVE),  # no past frame enters the VLM (past_layers = 0): it is single's
 }
 assert set(BLOCK_RULES) == set(MODES), "every mode needs its block rules"
 
@@ -371,6 +383,9 @@ def encode(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, fra
     """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L).
 
     ``checkpoint``: recompute each block in the backward pass (gradient checkpointing)."""
+    if cfg.uses_memory:  # the history stays in the vision tower; the VLM runs single's path
+        embeds = memory_tokens(backbone, cfg, images, frame_pad, checkpoint)
+        return encode_current(backbone, cfg, None, embeds, backbone.embed_text(text_ids), text_valid, checkpoint)
     if cfg.past_layers == 0:
         images, frame_pad = images[:, -1:], frame_pad[:, -1:]
     embeds = embed_frames(backbone, images)
@@ -381,6 +396,59 @@ def encode(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, fra
         return encode_joint(backbone, cfg, embeds, frame_pad, text, text_valid, checkpoint)
     past = encode_past(backbone, cfg, embeds[:, :-1], frame_pad[:, :-1], checkpoint)
     return encode_current(backbone, cfg, past, embeds[:, -1], text, text_valid, checkpoint)
+
+
+# ----------------------------------------------------------------------------------------------
+# mode="mem": MEM-style video memory in the vision tower (camera views are independent videos)
+# ----------------------------------------------------------------------------------------------
+def _memory_tower(backbone: nn.Module) -> nn.Module:
+    if not all(hasattr(backbone, f) for f in ("memory_features", "memory_past", "memory_current")):
+        raise ValueError(f"mode='mem' needs a backbone with a SigLIP vision tower (PaliGemma); "
+                         f"{type(backbone).__name__} has no space-time vision layers")
+    return backbone
+
+
+def memory_features(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor) -> torch.Tensor:
+    """(B, T, V, 3, H, W) in [0, 1] -> (B, T, V*P, Dv): each frame through the vision layers before the
+    first space-time layer (window-independent: computed once per frame)."""
+    b, t, v = images.shape[:3]
+    feats = _memory_tower(backbone).memory_features(images.flatten(0, 2), cfg.mem_temporal_layers)
+    return feats.reshape(b, t, v * feats.shape[1], feats.shape[2])
+
+
+def _per_view(x: torch.Tensor, views: int) -> torch.Tensor:
+    """(B, ..., V*P, D) -> (B*V, ..., P, D): one video per camera view."""
+    b, mid, d = x.shape[0], x.shape[1:-2], x.shape[-1]
+    x = x.reshape(b, *mid, views, -1, d).movedim(-3, 1)
+    return x.reshape(b * views, *mid, x.shape[-2], d)
+
+
+def memory_past(backbone: nn.Module, cfg: ContextVLAConfig, feats: torch.Tensor, past_pad: torch.Tensor,
+                checkpoint: bool = False):
+    """The past frames' keys/values at the space-time layers (``siglip_memory.TemporalCache``).
+
+    feats: (B, T-1, V*P, Dv) ``memory_features`` of the past frames; past_pad: (B, T-1) bool."""
+    views = len(cfg.cameras)
+    pad = past_pad.repeat_interleave(views, dim=0)
+    return _memory_tower(backbone).memory_past(_per_view(feats, views), pad, cfg.mem_temporal_layers, checkpoint)
+
+
+def memory_current(backbone: nn.Module, cfg: ContextVLAConfig, past, feat: torch.Tensor,
+                   checkpoint: bool = False) -> torch.Tensor:
+    """(B, V*P, Dv) current-frame features -> (B, V*P, D) image tokens, attending to ``past`` (None: no history)."""
+    views = len(cfg.cameras)
+    b = feat.shape[0]
+    tokens = _memory_tower(backbone).memory_current(_per_view(feat, views), past, cfg.mem_temporal_layers, checkpoint)
+    return tokens.reshape(b, views * tokens.shape[1], tokens.shape[2])
+
+
+def memory_tokens(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, frame_pad: torch.Tensor,
+                  checkpoint: bool = False) -> torch.Tensor:
+    """(B, T, V, 3, H, W), frame_pad (B, T) -> (B, V*P, D): the current frame's tokens with the history
+    folded in by the vision tower (``memory_past`` then ``memory_current``)."""
+    feats = memory_features(backbone, cfg, images)
+    past = memory_past(backbone, cfg, feats[:, :-1], frame_pad[:, :-1], checkpoint) if feats.shape[1] > 1 else None
+    return memory_current(backbone, cfg, past, feats[:, -1], checkpoint)
 
 
 # ----------------------------------------------------------------------------------------------

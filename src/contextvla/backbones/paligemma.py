@@ -10,6 +10,9 @@ context module needs, as pure functions of their inputs:
   masks and position ids the caller builds (see ``backbones/blocks.py``).
 - ``visual_positions`` / ``text_positions``: position ids for the token layout (1-D here; a
   backbone with multimodal RoPE returns its own shape, with the sequence as the last dim).
+- ``memory_features`` / ``memory_past`` / ``memory_current``: the SigLIP tower with MEM's
+  space-time layers (``mode="mem"``, see ``backbones/siglip_memory.py``); the last one returns
+  projected image tokens like ``embed_images``.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from transformers import PaliGemmaConfig as HFPaliGemmaConfig
 from transformers import PaliGemmaForConditionalGeneration
 
 from ..config import BackboneConfig
+from . import siglip_memory
 from .base import VLMBackbone
 
 
@@ -107,3 +111,24 @@ class PaliGemmaBackbone(VLMBackbone):
     def text_positions(self, start: int, valid: torch.Tensor) -> torch.Tensor:
         """Text tokens after slot ``start``; valid tokens get consecutive positions: (B, L)."""
         return start + torch.cumsum(valid.long(), dim=1) - 1 + (~valid).long()
+
+    # --- MEM video memory (mode="mem"): pure functions over the SigLIP layers ----------------
+    @property
+    def vision_tower(self) -> torch.nn.Module:
+        return self.vlm.model.vision_tower
+
+    def memory_features(self, pixels: torch.Tensor, temporal: list[int]) -> torch.Tensor:
+        """(N, 3, H, W) in [0, 1] -> (N, P, Dv): the tower up to its first space-time layer (per frame)."""
+        dtype = self.vision_tower.embeddings.patch_embedding.weight.dtype
+        return siglip_memory.frame_features(self.vision_tower, (pixels * 2.0 - 1.0).to(dtype), temporal)
+
+    def memory_past(self, feats: torch.Tensor, past_pad: torch.Tensor, temporal: list[int],
+                    checkpoint: bool = False) -> siglip_memory.TemporalCache:
+        """(N, S, P, Dv) past-frame features -> their keys/values at every space-time layer."""
+        return siglip_memory.encode_past(self.vision_tower, feats, past_pad, temporal, checkpoint)
+
+    def memory_current(self, feat: torch.Tensor, past: siglip_memory.TemporalCache | None, temporal: list[int],
+                       checkpoint: bool = False) -> torch.Tensor:
+        """(N, P, Dv) current-frame features -> (N, P, D) projected image tokens, as ``embed_images`` returns."""
+        h = siglip_memory.encode_current(self.vision_tower, feat, past, temporal, checkpoint)
+        return self.vlm.model.multi_modal_projector(h).to(self.layers[0].self_attn.q_proj.weight.dtype)

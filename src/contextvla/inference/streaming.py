@@ -22,8 +22,12 @@ Timeline (frame_stride s, a call every N = n_action_steps control steps, a frame
   worker uses its own stream). A call that finds no matching prepared past (first step, a call
   at an unexpected step) computes it on the critical path: the result is the same, only slower.
 - Modes: ``single`` (nothing to cache), ``full_causal`` (the past through all blocks),
-  ``contextvla`` and ``drop`` (the past through blocks < n), and ``full`` on a natively causal
-  backbone (Qwen2.5-VL). ``full`` on PaliGemma attends bidirectionally over every frame, the
+  ``contextvla`` and ``drop`` (the past through blocks < n), ``full`` on a natively causal
+  backbone (Qwen2.5-VL), and ``mem``: there the per-frame work kept in the history is the vision
+  tower up to its first space-time layer (``context.memory_features``), the prepared past is the
+  past frames' keys/values at the space-time layers (``context.memory_past``), and the call runs
+  the current frame through the rest of the tower attending to them (``context.memory_current``),
+  then the VLM on [current frame, text] as ``single`` does. ``full`` on PaliGemma attends bidirectionally over every frame, the
   current one and the text, so its past cannot be computed before the current frame: the wrapper
   says so (a warning at construction, ``caches_past`` False, ``timings["past_cached"]`` False)
   and runs every call's window jointly (``context.encode_joint``), keeping only each frame's
@@ -48,6 +52,7 @@ from typing import Any, Callable, Mapping
 import torch
 
 from .. import context
+from ..backbones.siglip_memory import TemporalCache
 from ..history import FrameHistory
 from ..text import tokenize_prompts
 
@@ -62,7 +67,7 @@ class _Frame:
 
     step: int
     pixels: torch.Tensor | None  # (B, V, 3, H, W) float in [0, 1] on the policy's device
-    tokens: torch.Tensor | None = None  # (B, V*P, D)
+    tokens: torch.Tensor | None = None  # (B, V*P, D); mode="mem": the features before the first space-time layer
 
 
 @dataclass
@@ -204,7 +209,8 @@ class StreamingPolicy:
     # ------------------------------------------------------------------------------------------
     @property
     def _uses_past(self) -> bool:
-        return self.config.past_layers > 0
+        """The calls need past frames: in VLM blocks (past_layers > 0) or in the vision tower (mode="mem")."""
+        return self.config.past_layers > 0 or self.config.uses_memory
 
     def _push(self, obs: Mapping[str, Any]) -> _Frame:
         cfg = self.config
@@ -258,7 +264,10 @@ class StreamingPolicy:
         if not todo:
             return
         pixels = torch.stack([f.pixels for f in todo], dim=1)  # (B, m, V, 3, H, W)
-        tokens = context.embed_frames(self.policy.backbone, pixels)
+        if self.config.uses_memory:  # per frame: the vision layers before the first space-time layer
+            tokens = context.memory_features(self.policy.backbone, self.config, pixels)
+        else:
+            tokens = context.embed_frames(self.policy.backbone, pixels)
         if tokens.is_cuda:  # on the worker's stream: the main stream reads the tokens later, and the pixels'
             tokens.record_stream(self._main_stream or torch.cuda.current_stream(tokens.device))  # blocks are
             for f in todo:  # released here while this stream may still be reading them
@@ -299,7 +308,11 @@ class StreamingPolicy:
                 items, pads = self._history.window()
                 past = self._encode_past(items[:-1], pads[:-1])
                 hit = False
-            prefix = context.encode_current(bb, cfg, past, frame.tokens, text, valid)
+            if cfg.uses_memory:  # the rest of the vision tower on the current frame, then single's path
+                embeds = context.memory_current(bb, cfg, past, frame.tokens)
+                prefix = context.encode_current(bb, cfg, None, embeds, text, valid)
+            else:
+                prefix = context.encode_current(bb, cfg, past, frame.tokens, text, valid)
         head_inputs = {k: obs[k] for k in getattr(policy.head, "batch_keys", ()) if k in obs}  # e.g. DiT's embodiment_id
         chunk = policy.decode(prefix, state, noise, hold_action=self._last_action, **head_inputs)
         if chunk.is_cuda:
@@ -323,10 +336,14 @@ class StreamingPolicy:
         ids, valid = tokenize_prompts(policy.tokenizer, policy.head.prompts(list(tasks), state), cfg.max_text_len)
         return state, ids.to(state.device), valid.to(state.device)
 
-    def _encode_past(self, items: list[_Frame], pads: list[bool]) -> context.PastCache:
+    def _encode_past(self, items: list[_Frame], pads: list[bool]) -> Any:
+        """The next call's past: a ``context.PastCache`` (VLM blocks), or for mode="mem" the vision
+        tower's ``siglip_memory.TemporalCache``."""
         self._embed(items)
         embeds = torch.stack([f.tokens for f in items], dim=1)  # (B, T-1, V*P, D)
         pad = torch.tensor(pads, dtype=torch.bool, device=embeds.device).expand(embeds.shape[0], -1)
+        if self.config.uses_memory:
+            return context.memory_past(self.policy.backbone, self.config, embeds, pad)
         return context.encode_past(self.policy.backbone, self.config, embeds, pad)
 
     # ------------------------------------------------------------------------------------------
@@ -405,3 +422,8 @@ def _record_stream(obj: Any, stream: Any) -> None:
             _record_stream(v, stream)
         for t in (obj.valid, obj.frame_ids, obj.hidden, obj.context, obj.context_valid):
             _record_stream(t, stream)
+    elif isinstance(obj, TemporalCache):
+        for k, v in obj.kv:
+            _record_stream(k, stream)
+            _record_stream(v, stream)
+        _record_stream(obj.valid, stream)
