@@ -28,16 +28,18 @@ def test_plan_covers_every_task_dedups_and_sets_the_method_overrides():
     plan = build_plan()
     assert plan.tasks == ["pnp-twice", "cover-stack", "clench", "pick-place"]
     names = {t: [r.name for r in plan.runs if r.task == t] for t in plan.tasks}
-    assert names["pnp-twice"] == ["single", "full", "contextvla", "drop", "contextvla-f2", "contextvla-f4",
-                                  "contextvla-n1", "contextvla-n3", "contextvla-n4"]  # 8 frames n=2 trained once
-    for t in ("cover-stack", "clench", "pick-place"):
-        assert names[t] == ["single", "full", "contextvla", "drop"]
-    assert len(plan.runs) == 21 and len({r.key for r in plan.runs}) == 21
+    assert names["pnp-twice"] == ["single", "full", "contextvla", "drop", "mem", "contextvla-f2", "contextvla-f4",
+                                  "contextvla-n1", "contextvla-n3", "contextvla-n4", "mem-f2", "mem-f4"]
+    for t in ("cover-stack", "clench", "pick-place"):  # (8 frames n=2 and 8-frame mem are trained once)
+        assert names[t] == ["single", "full", "contextvla", "drop", "mem"]
+    assert len(plan.runs) == 27 and len({r.key for r in plan.runs}) == 27
     runs = _by_key(plan)
     assert runs["clench/single"] == ("policy.mode=single",)
     assert runs["clench/full"] == ("policy.mode=full", "policy.num_frames=8")
     assert runs["clench/contextvla"] == ("policy.mode=contextvla", "policy.num_frames=8", "policy.compress_layer=2")
     assert runs["clench/drop"] == ("policy.mode=drop", "policy.num_frames=8", "policy.compress_layer=2")
+    assert runs["clench/mem"] == ("policy.mode=mem", "policy.num_frames=8", "policy.mem_temporal_every=1")
+    assert runs["pnp-twice/mem-f4"] == ("policy.mode=mem", "policy.num_frames=4", "policy.mem_temporal_every=1")
     assert runs["pnp-twice/contextvla-f2"] == ("policy.mode=contextvla", "policy.num_frames=2",
                                                "policy.compress_layer=2")
     assert runs["pnp-twice/contextvla-f4"][1] == "policy.num_frames=4"
@@ -48,6 +50,9 @@ def test_plan_covers_every_task_dedups_and_sets_the_method_overrides():
     assert plan.ablation == [(2, 2, "contextvla-f2"), (4, 2, "contextvla-f4"), (8, 2, "contextvla"),
                              (8, 1, "contextvla-n1"), (8, 2, "contextvla"), (8, 3, "contextvla-n3"),
                              (8, 4, "contextvla-n4")]
+    # the history-length comparison: contextvla (n=2) and mem at 2 / 4 / 8 frames
+    assert plan.history == [(2, "contextvla-f2", "mem-f2"), (4, "contextvla-f4", "mem-f4"), (8, "contextvla", "mem")]
+    assert build_plan(tasks=["clench"]).history == []
 
 
 def test_tasks_and_only_filters_and_their_errors(capsys):
@@ -269,18 +274,21 @@ def test_tables_are_built_from_the_result_jsons(tmp_path):
     _fake_eval(tmp_path, "clench", "single", 1, 4)
     _fake_eval(tmp_path, "clench", "contextvla", 9, 10)
     _fake_eval(tmp_path, "clench", "full", 5, 5)
+    _fake_eval(tmp_path, "pnp-twice", "mem", 8, 9, ms=15.0, train_s=240.0)
+    _fake_eval(tmp_path, "pnp-twice", "mem-f2", 1, 3, ms=9.0)
 
     md = reproduce.write_report(tmp_path, plan, budget, _args(), wall_s=90.0)
     lines = md.splitlines()
     t4 = lines.index("| method | pnp-twice | clench | average |")
     assert lines[t4 + 1] == "|---|---|---|---|"
-    rows = lines[t4 + 2:t4 + 6]
-    assert [r.split(" | ")[0] for r in rows] == ["| single", "| full", "| contextvla", "| drop"]
+    rows = lines[t4 + 2:t4 + 7]
+    assert [r.split(" | ")[0] for r in rows] == ["| single", "| full", "| contextvla", "| drop", "| mem"]
     assert rows[0] == "| single | 0/10 (0%); partial 2/10 (20%) | 1/10 (10%); partial 4/10 (40%) | 5%; partial 30% |"
     assert rows[1] == "| full | - | 5/10 (50%); partial 5/10 (50%) | 50%; partial 50% (1 of 2 tasks) |"
     assert rows[2].startswith("| contextvla | 6/10 (60%); partial 9/10 (90%) | 9/10 (90%); partial 10/10 (100%) "
                               "| 75%; partial 95% |")
     assert rows[3] == "| drop | - | - | - |"
+    assert rows[4] == "| mem | 8/10 (80%); partial 9/10 (90%) | - | 80%; partial 90% (1 of 2 tasks) |"
 
     t7 = lines.index("| frames | n | run | success | partial | train time | ms per inference call |")
     table7 = lines[t7 + 2:t7 + 9]
@@ -295,13 +303,22 @@ def test_tables_are_built_from_the_result_jsons(tmp_path):
     assert "| n/a | n/a |" in table7[6]
     assert "- pnp-twice contextvla-n4: compress_layer=4" in md
     assert "Wall time of this invocation 1.5 min" in md and "clench contextvla 0.008" in md  # McNemar: 8 vs 0 discordant
+    # mem vs contextvla with the same frames: 2 discordant episodes each way round -> p = 0.5
+    assert "`mem` vs `contextvla` with the same frames (paired seeds): pnp-twice mem 0.500, pnp-twice mem-f2 0.500." in md
+    th = lines.index("| frames | contextvla success | mem success | p (mem vs contextvla) | train time (contextvla / mem) "
+                     "| ms per call (contextvla / mem) |")
+    assert lines[th + 2] == ("| 2 | 3/10 (30%, CI 10-50) | 1/10 (10%, CI 0-30) | 0.500 | 2.0 / 2.0 min "
+                             "| 10.0 / 9.0 |")
+    assert lines[th + 3] == "| 4 | - | - | - | - / - min | - / - |"
+    assert lines[th + 4] == ("| 8 | 6/10 (60%, CI 40-80) | 8/10 (80%, CI 60-100) | 0.500 | 5.0 / 4.0 min "
+                             "| 20.0 / 15.0 |")
 
     results = json.loads((tmp_path / "results.json").read_text())
-    assert results["wall_s"] == 90.0 and results["train_s_total"] == 5 * 120.0 + 300.0
+    assert results["wall_s"] == 90.0 and results["train_s_total"] == 6 * 120.0 + 300.0 + 240.0
     rec = next(r for r in results["runs"] if r["task"] == "pnp-twice" and r["name"] == "contextvla")
     assert rec["success"]["k"] == 6 and rec["ms_per_call"] == 20.0 and rec["train_s"] == 300.0
     assert (tmp_path / "results.md").read_text() == md
-    for png in ("table4.png", "table7.png"):
+    for png in ("table4.png", "table7.png", "history.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -316,18 +333,19 @@ def test_reproduce_one_task_end_to_end_then_resumes(tmp_path, monkeypatch, capsy
     monkeypatch.setattr(experiments, "POLL_S", 0.01)
     monkeypatch.setattr(experiments, "launch", InProcessTrain)
     out = tmp_path / "rep"
-    argv = ["reproduce", "--tasks", "clench", "--only", "single,contextvla", "--episodes", "2", "--steps", "2",
+    argv = ["reproduce", "--tasks", "clench", "--only", "single,contextvla,mem", "--episodes", "2", "--steps", "2",
             "--batch-size", "4", "--eval-episodes", "1", "--jobs", "1", "--workers", "1", "--videos", "0",
             "--set", "logging.progress_bar=false", "--set", "logging.tensorboard=false", "--out", str(out)]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert "budget cpu" in text and "2 training run(s)" in text
+    assert "budget cpu" in text and "3 training run(s)" in text
     results = json.loads((out / "results.json").read_text())
-    assert results["tasks"] == ["clench"] and [r["name"] for r in results["runs"]] == ["single", "contextvla"]
+    assert results["tasks"] == ["clench"] and [r["name"] for r in results["runs"]] == ["single", "contextvla", "mem"]
     for rec in results["runs"]:
         assert rec["success"]["n"] == 1 and rec["ms_per_call"] > 0 and rec["train_s"] > 0
         assert rec["policy"]["mode"] == rec["name"] and rec["policy"]["preset"] == "demo"
     assert results["runs"][1]["policy"]["num_frames"] == 8 and results["runs"][1]["policy"]["compress_layer"] == 2
+    assert results["runs"][2]["policy"]["num_frames"] == 8 and "p_vs_contextvla" in results["runs"][2]
     md = (out / "results.md").read_text()
     assert "| method | clench | average |" in md and "| drop | - | - |" in md and "Table 7" not in md
     assert (out / "table4.png").is_file() and (out / "training_curves_clench.png").is_file()

@@ -3,15 +3,19 @@
 For every built-in task (``pnp-twice``, ``cover-stack``, ``clench``, ``pick-place``):
 
 1. generate scripted demonstrations (``out/data/<task>``);
-2. train ``single``, ``full`` (8 frames), ``contextvla`` (8 frames, n=2) and ``drop`` (8 frames,
-   n=2) through ``python -m contextvla train`` subprocesses, ``--jobs`` at a time across tasks
-   (``out/runs/<task>/<run>``); on ``pnp-twice`` also the Table 7 ablation: ContextVLA with 2 / 4
-   frames (n=2) and with n=1 / 3 / 4 (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one; n=3
-   is not in the paper (1, 2, 4 of 18 blocks): it is the deepest n the 4-block ``demo`` policy takes;
+2. train ``single``, ``full`` (8 frames), ``contextvla`` (8 frames, n=2), ``drop`` (8 frames,
+   n=2) and ``mem`` (8 frames, MEM-style video memory in the vision tower) through ``python -m
+   contextvla train`` subprocesses, ``--jobs`` at a time across tasks (``out/runs/<task>/<run>``);
+   on ``pnp-twice`` also the Table 7 ablation: ContextVLA with 2 / 4 frames (n=2) and with n=1 / 3 / 4
+   (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one; n=3 is not in the paper (1, 2, 4 of
+   18 blocks): it is the deepest n the 4-block ``demo`` policy takes -- and ``mem`` with 2 / 4 frames
+   (the history-length comparison of the two ways to give the policy a history);
 3. as soon as a task's last run is trained (the other job slots go on training), evaluate its runs
-   on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``);
+   on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``, and for ``mem``
+   also vs ``contextvla`` with the same frames);
 4. write ``results.md`` (Table 4: methods x tasks; Table 7: the ablation with train time and ms
-   per inference call), ``results.json``, ``table4.png``, ``table7.png`` and the training curves.
+   per inference call; the history-length table, contextvla vs mem), ``results.json``,
+   ``table4.png``, ``table7.png``, ``history.png`` and the training curves.
 
 Every stage is skipped when its output exists (a dataset, a run's ``final/`` checkpoint, a run's
 evaluation), so an interrupted reproduction resumes where it stopped; ``--fresh`` starts over.
@@ -45,7 +49,7 @@ from .experiments import (
 SUITES: dict[str, tuple[str, ...]] = {"nonmarkov": ("pnp-twice", "cover-stack", "clench", "pick-place")}
 PARTIAL = {"pnp-twice": "placed on B", "cover-stack": "cube covered", "clench": "one close-open cycle",
            "pick-place": "cube lifted"}
-METHODS = ("single", "full", "contextvla", "drop")  # Table 4 rows
+METHODS = ("single", "full", "contextvla", "drop", "mem")  # Table 4 rows
 METHOD_NOTES = {  # what each row computes (context.BLOCK_RULES); written under Table 4
     "single": "the current frame only, the backbone's own attention",
     "full": "8 frames through every block with the backbone's own attention (bidirectional over all frames and "
@@ -53,7 +57,14 @@ METHOD_NOTES = {  # what each row computes (context.BLOCK_RULES); written under 
     "contextvla": "8 frames, the paper's causal rule in blocks < n = 2, one context token, the backbone's own "
                   "attention from block n on",
     "drop": "as contextvla, the past discarded at block n without a context token",
+    "mem": "8 frames through the vision tower with MEM's frame-causal space-time attention (LeRobot pi05's visual "
+           "memory) in both of its 2 layers (mem_temporal_every=1), only the current frame's tokens reach the VLM, "
+           "which then runs single's path",
 }
+# Both budgets' policies (demo, small) have 2-layer vision towers: the reference's every-4th layer would give
+# no space-time layer; 1 makes both layers attend across frames (2 would keep one, the last).
+MEM_TEMPORAL_EVERY = 1
+HISTORY = (2, 4, 8)  # the history-length comparison on the ablation task: contextvla (n=2) vs mem
 ABLATION_TASK = "pnp-twice"
 ABLATION = [(2, 2), (4, 2), (8, 2), (8, 1), (8, 2), (8, 3), (8, 4)]  # Table 7 rows: (frames, n)
 EVAL_SEED = 10_000  # evaluation episode i of every policy uses seed EVAL_SEED + --seed + i
@@ -103,6 +114,7 @@ class Plan:
     tasks: list[str]
     runs: list[Run]  # deduplicated, in training order (Table 4 methods first)
     ablation: list[tuple[int, int, str]]  # Table 7 rows: (frames, n, run name); empty without the ablation task
+    history: list[tuple[int, str, str]] = field(default_factory=list)  # (frames, contextvla run, mem run) rows
     skipped: dict[str, str] = field(default_factory=dict)  # run key -> why this budget cannot train it
 
 
@@ -114,7 +126,13 @@ def method_overrides(mode: str, frames: int = 8, n: int = 2) -> tuple[str, ...]:
     if mode == "single":
         return ("policy.mode=single",)
     out = (f"policy.mode={mode}", f"policy.num_frames={frames}")
+    if mode == "mem":
+        return out + (f"policy.mem_temporal_every={MEM_TEMPORAL_EVERY}",)
     return out + (f"policy.compress_layer={n}",) if mode in ("contextvla", "drop") else out
+
+
+def mem_name(frames: int) -> str:
+    return "mem" if frames == 8 else f"mem-f{frames}"
 
 
 def ablation_name(frames: int, n: int) -> str:
@@ -127,6 +145,7 @@ def task_candidates(task: str) -> list[tuple[str, tuple[str, ...]]]:
     runs = [(m, method_overrides(m)) for m in METHODS]
     if task == ABLATION_TASK:
         runs += [(ablation_name(f, n), method_overrides("contextvla", f, n)) for f, n in ABLATION]
+        runs += [(mem_name(f), method_overrides("mem", f)) for f in HISTORY]
     return runs
 
 
@@ -158,6 +177,7 @@ def build_plan(suite: str = "nonmarkov", tasks: list[str] | None = None, only: l
         raise ReproduceError(f"unknown run name(s) {bad} in --only; valid names: {', '.join(run_names(suite))}")
     runs: list[Run] = []
     ablation: list[tuple[int, int, str]] = []
+    history: list[tuple[int, str, str]] = []
     for task in tasks:
         seen: dict[tuple[str, ...], str] = {}  # identical overrides -> one run (the first name)
         for name, overrides in task_candidates(task):
@@ -172,9 +192,12 @@ def build_plan(suite: str = "nonmarkov", tasks: list[str] | None = None, only: l
             rows = [(f, n, seen[tuple(sorted(method_overrides("contextvla", f, n)))]) for f, n in ABLATION]
             if any(name in have for _, _, name in rows):
                 ablation = [(f, n, name if name in have else "") for f, n, name in rows]
+            pairs = [(f, ablation_name(f, 2), mem_name(f)) for f in HISTORY]
+            if any(c in have or m in have for _, c, m in pairs):
+                history = [(f, c if c in have else "", m if m in have else "") for f, c, m in pairs]
     if not runs:
         raise ReproduceError(f"--only {','.join(only)} selects no run of the task(s) {', '.join(tasks)}")
-    return Plan(tasks, runs, ablation)
+    return Plan(tasks, runs, ablation, history)
 
 
 def check_plan(plan: Plan, budget: Budget, extra: list[str]) -> None:
@@ -394,7 +417,8 @@ def collect(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wal
                                "skipped": plan.skipped.get(run.key), "run_dir": str(run_dir),
                                "train_s": read_json(run_dir / "train_time.json").get("seconds")}
         cfg = read_json(run_dir / "final" / "config.json")
-        rec["policy"] = {k: cfg.get(k) for k in ("preset", "mode", "num_frames", "frame_stride", "compress_layer")
+        rec["policy"] = {k: cfg.get(k) for k in ("preset", "mode", "num_frames", "frame_stride", "compress_layer",
+                                                 "mem_temporal_every")
                          } if cfg else None
         ev = read_json(eval_json)
         if ev and ev.get("seeds") == seeds:
@@ -408,6 +432,11 @@ def collect(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wal
         if "_successes" in rec and base is not None and base is not rec and "_successes" in base \
                 and len(base["_successes"]) == len(rec["_successes"]):
             rec["p_vs_single"] = mcnemar_exact_p(base["_successes"], rec["_successes"])
+        rival = next((r for r in records if r["task"] == rec["task"] and r["name"] == _contextvla_of(rec["name"])),
+                     None)  # mem: the contextvla run with the same frames
+        if "_successes" in rec and rival is not None and "_successes" in rival \
+                and len(rival["_successes"]) == len(rec["_successes"]):
+            rec["p_vs_contextvla"] = mcnemar_exact_p(rival["_successes"], rec["_successes"])
     for rec in records:
         rec.pop("_successes", None)
     train = [r["train_s"] for r in records if r.get("train_s") is not None]
@@ -417,7 +446,14 @@ def collect(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wal
             "methods": list(METHODS), "method_notes": dict(METHOD_NOTES), "ablation_task": ABLATION_TASK,
             "partial": {t: PARTIAL.get(t, "as the task defines it") for t in plan.tasks},
             "ablation": [{"frames": f, "n": n, "run": name} for f, n, name in plan.ablation],
+            "history": [{"frames": f, "contextvla": c, "mem": m} for f, c, m in plan.history],
             "wall_s": wall_s, "train_s_total": sum(train), "eval_s_total": sum(evals)}
+
+
+def _contextvla_of(name: str) -> str | None:
+    """The contextvla run a mem run is compared with (same frames), else None."""
+    frames = next((f for f in HISTORY if mem_name(f) == name), None)
+    return None if frames is None else ablation_name(frames, 2)
 
 
 def write_report(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wall_s: float) -> str:
@@ -428,6 +464,8 @@ def write_report(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace
     report.plot_table4(results, out / "table4.png")
     if results["ablation"]:
         report.plot_table7(results, out / "table7.png")
+    if results["history"]:
+        report.plot_history(results, out / "history.png")
     for task in plan.tasks:
         dirs = [out / "runs" / task / r.name for r in plan.runs if r.task == task]
         if any((d / "metrics.jsonl").is_file() for d in dirs):

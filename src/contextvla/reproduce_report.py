@@ -2,7 +2,8 @@
 
 ``results`` (built by ``reproduce.collect``) names what to render: ``methods`` (the Table 4 rows,
 with ``method_notes``), ``tasks`` and their ``partial`` success definitions, ``ablation`` (Table 7
-rows on ``ablation_task``), and one record per run.
+rows on ``ablation_task``), ``history`` (frames, contextvla run, mem run rows on the same task), and
+one record per run (``p_vs_single``, and for mem runs ``p_vs_contextvla``: exact McNemar p-values).
 """
 
 from __future__ import annotations
@@ -63,6 +64,25 @@ def table7_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def history_markdown(results: dict) -> str:
+    """contextvla vs mem at each history length, on the ablation task."""
+    lines = ["| frames | contextvla success | mem success | p (mem vs contextvla) | train time (contextvla / mem) "
+             "| ms per call (contextvla / mem) |", "|---|---|---|---|---|---|"]
+
+    def minutes(rec):
+        return f"{rec['train_s'] / 60:.1f}" if rec and rec.get("train_s") is not None else "-"
+
+    def ms(rec):
+        return f"{rec['ms_per_call']:.1f}" if rec and rec.get("ms_per_call") is not None else "-"
+
+    for row in results["history"]:
+        ctx, mem = (_find(results, results["ablation_task"], row[k]) if row[k] else None for k in ("contextvla", "mem"))
+        p = _p(mem["p_vs_contextvla"]) if mem and "p_vs_contextvla" in mem else "-"
+        lines.append(f"| {row['frames']} | {_cell(ctx, ci=True)} | {_cell(mem, ci=True)} | {p} | "
+                     f"{minutes(ctx)} / {minutes(mem)} min | {ms(ctx)} / {ms(mem)} |")
+    return "\n".join(lines)
+
+
 def _p(p: float) -> str:
     return f"{p:.3f}" if p >= 0.001 else "<0.001"
 
@@ -85,19 +105,32 @@ def markdown(results: dict) -> str:
     if pvals:
         parts += ["", "Exact McNemar p-value of the success outcomes vs `single` (paired seeds): "
                   + ", ".join(pvals) + "."]
+    rivals = [f"{r['task']} {r['name']} {_p(r['p_vs_contextvla'])}" for r in results["runs"] if "p_vs_contextvla" in r]
+    if rivals:
+        parts += ["", "Exact McNemar p-value of `mem` vs `contextvla` with the same frames (paired seeds): "
+                  + ", ".join(rivals) + "."]
     if results["ablation"]:
         parts += ["", f"## Table 7: ablation on {results['ablation_task']}", "",
                   ("ContextVLA with 2 / 4 / 8 frames (n = 2) and with the context token at block n = 1 / 2 / 3 / 4 "
                    "(8 frames); success and partial success with 95% Wilson intervals; train time of the run; "
                    "median ms per inference call (a call that computes a new action chunk)."), "",
                   table7_markdown(results)]
+    if results.get("history"):
+        parts += ["", f"## History length on {results['ablation_task']}: contextvla vs mem", "",
+                  ("The same frames (at the preset's stride) given to the policy two ways: ContextVLA (n = 2, "
+                   "through the VLM's first blocks, one context token) and MEM-style video memory (through the "
+                   "vision tower, only the current frame's tokens to the VLM). Success with 95% Wilson intervals, "
+                   "exact McNemar p of mem vs contextvla on the paired seeds, train time, median ms per inference "
+                   "call (uncached: every frame recomputed per call)."), "",
+                  history_markdown(results)]
     skipped = [f"- {r['task']} {r['name']}: {r['skipped']}" for r in results["runs"] if r.get("skipped")]
     if skipped:
         parts += ["", "Not trained (the budget's policy cannot build them):", "", *skipped]
     parts += ["", (f"Wall time of this invocation {results['wall_s'] / 60:.1f} min (stages reused from earlier "
                    f"invocations are not in it); training {results['train_s_total'] / 60:.1f} min and evaluation "
                    f"{results['eval_s_total'] / 60:.1f} min summed over the runs."), "",
-              (f"Plots: `table4.png`{', `table7.png`' if results['ablation'] else ''}, `training_curves_<task>.png`; "
+              (f"Plots: `table4.png`{', `table7.png`' if results['ablation'] else ''}"
+               f"{', `history.png`' if results.get('history') else ''}, `training_curves_<task>.png`; "
                "per task: `eval/<task>/comparison.md` (and `.png`).")]
     return "\n".join(parts) + "\n"
 
@@ -164,6 +197,36 @@ def plot_table7(results: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend(handles=handles, fontsize=8, loc="upper left")
     fig.suptitle(f"ablation on {results['ablation_task']} ({results['budget']['name']} budget)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_history(results: dict, path: Path) -> Path:
+    """Success (95% CI) of contextvla and mem against the number of frames; ms per call on the right axis."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    twin = ax.twinx()
+    xs = [row["frames"] for row in results["history"]]
+    for method, style in (("contextvla", "o-"), ("mem", "s-")):
+        recs = [_find(results, results["ablation_task"], row[method]) if row[method] else None
+                for row in results["history"]]
+        rate = [100 * r["success"]["rate"] if r and "success" in r else math.nan for r in recs]
+        err = [[100 * (r["success"]["rate"] - r["success"]["ci95"][0]) if r and "success" in r else 0 for r in recs],
+               [100 * (r["success"]["ci95"][1] - r["success"]["rate"]) if r and "success" in r else 0 for r in recs]]
+        line = ax.errorbar(xs, rate, yerr=err, fmt=style, capsize=3, label=f"{method} success")
+        twin.plot(xs, [r.get("ms_per_call") if r and r.get("ms_per_call") is not None else math.nan for r in recs],
+                  ":", marker=style[0], color=line[0].get_color(), alpha=0.6, label=f"{method} ms per call")
+    ax.set_xticks(xs)
+    ax.set_xlabel("frames (history + current)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    twin.set_ylabel("ms per inference call (uncached)", color="#666")
+    handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, fontsize=7, loc="lower right")
+    ax.set_title(f"history length on {results['ablation_task']} ({results['budget']['name']} budget)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
