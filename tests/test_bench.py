@@ -14,11 +14,11 @@ def test_latency_bench_writes_json_and_png(tmp_path, capsys):
                "--extra-rows", "full+cache", "--phase-reps", "1", "--out", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "contextvla+cache" in printed and "speedup vs full" in printed
+    assert "contextvla+cache" in printed and "mem+cache" in printed and "speedup vs full" in printed
     res = json.loads(out.read_text())
     assert res["benchmark"] == "latency" and res["preset"] == "tiny" and res["reps"] == 2
     flow = res["heads"]["flow"]
-    assert set(flow["rows"]) == {"single", "full", "contextvla", "contextvla+cache", "full+cache"}
+    assert set(flow["rows"]) == {"single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache", "full+cache"}
     for name, row in flow["rows"].items():
         assert row["median_ms"] > 0 and row["p90_ms"] >= row["median_ms"] and len(row["samples_ms"]) == 2
         assert flow["ratios"][name]["speedup_vs_full"] > 0 and flow["ratios"][name]["vs_single"] > 0
@@ -26,9 +26,13 @@ def test_latency_bench_writes_json_and_png(tmp_path, capsys):
     assert cache["prepare_median_ms"] > 0 and cache["cache_hits"] == cache["calls"] - 1  # all but the first
     assert cache["max_abs_diff_vs_uncached"] <= 1e-5
     assert flow["rows"]["full+cache"]["max_abs_diff_vs_uncached"] <= 1e-5
+    mem = flow["rows"]["mem+cache"]
+    assert mem["prepare_median_ms"] > 0 and mem["cache_hits"] == mem["calls"] - 1
+    assert mem["max_abs_diff_vs_uncached"] <= 1e-5 and flow["config"]["mem_temporal_layers"] == [0, 1]
     assert set(flow["targets"]) == {"cache_speedup_vs_full >= 3", "cache_vs_single <= 1.15"}
     assert set(flow["phases"]["contextvla"]) >= {"vision_ms", "past_blocks_ms", "current_blocks_lt_n_ms",
                                                  "current_blocks_ge_n_ms", "expert_ms"}
+    assert flow["phases"]["mem"]["past_blocks_ms"] > 0 and flow["phases"]["mem+cache"]["past_blocks_ms"] < 0.5
     assert flow["config"]["num_frames"] == 4 and flow["config"]["tokens_per_frame"] == 32
     assert res["paper_table5_ms"]["contextvla+cache"] == 96.3
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -39,8 +43,9 @@ def test_latency_covers_the_fast_and_dit_heads():
                               overrides={"fast_max_decode_len": 8})
     for head in ("fast", "dit"):
         rows = res["heads"][head]["rows"]
-        assert set(rows) == {"single", "full", "contextvla", "contextvla+cache"}, head
+        assert set(rows) == {"single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache"}, head
         assert rows["contextvla+cache"]["max_abs_diff_vs_uncached"] <= 1e-5, head
+        assert rows["mem+cache"]["max_abs_diff_vs_uncached"] <= 1e-5, head
 
 
 def test_latency_unknown_head_is_reported_not_fatal():
@@ -56,12 +61,13 @@ def test_train_bench_in_process_writes_json_and_png(tmp_path):
     assert rc == 0
     res = json.loads(out.read_text())
     assert res["benchmark"] == "train" and res["batch"] == 2 and res["timing"] == "interleaved"
-    assert list(res["rows"]) == ["single", "full", "contextvla-n1", "contextvla-n2"]
+    assert list(res["rows"]) == ["single", "full", "contextvla-n1", "contextvla-n2", "mem"]
     assert "contextvla-n4" in res["skipped"]  # tiny has 4 blocks: n must be < 4
     for row in res["rows"].values():
         assert row["median_ms"] > 0 and row["peak_rss_mb"] > 0 and row["params"] > 0
     assert res["rows"]["single"]["num_frames"] == 1 and res["rows"]["full"]["past_layers"] == 4
     assert res["rows"]["contextvla-n1"]["past_layers"] == 1
+    assert res["rows"]["mem"]["num_frames"] == 4 and res["rows"]["mem"]["past_layers"] == 0
     assert "n2_speedup_vs_full >= 3" in res["targets"]
     assert out.with_suffix(".png").exists()
 
@@ -102,3 +108,12 @@ def test_summarize(xs, median, p90):
     s = latency.summarize(xs)
     assert s["median_ms"] == pytest.approx(median) and s["p90_ms"] == pytest.approx(p90)
     assert s["samples_ms"] == xs
+
+
+def test_qwen_presets_skip_the_mem_rows_with_the_reason():
+    res = latency.run_latency("qwen_tiny", frames=2, reps=1, warmup=0, phases=False, log=None)
+    flow = res["heads"]["flow"]
+    assert "mem" not in flow["rows"] and "SigLIP" in flow["skipped_rows"]["mem+cache"]
+    assert "mem+cache: skipped" in latency.format_table(res)
+    tr = train_step.run_train("qwen_tiny", frames=2, batch=1, steps=1, warmup=0, rows=["mem"], isolate=False, log=None)
+    assert tr["rows"] == {} and "SigLIP" in tr["skipped"]["mem"]

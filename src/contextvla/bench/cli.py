@@ -33,7 +33,8 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCH")
-    lat = sub.add_parser("latency", help="milliseconds per policy call: single / full / contextvla / contextvla+cache",
+    lat = sub.add_parser("latency", help="milliseconds per policy call: single / full / contextvla / contextvla+cache / "
+                                         "mem / mem+cache",
                          description="Median and p90 ms per policy call (same process, same weights).")
     _common(lat, "outputs/bench/latency.json")
     lat.add_argument("--reps", type=int, default=20, help="timed calls per row (default 20)")
@@ -47,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--no-phases", action="store_true", help="skip the per-phase breakdown")
     lat.add_argument("--phase-reps", type=int, default=None, help="reps of the phase breakdown (default max(5, reps/2))")
 
-    tr = sub.add_parser("train", help="training step time and peak memory: single / full / contextvla n=1,2,4",
+    tr = sub.add_parser("train", help="training step time and peak memory: single / full / contextvla n=1,2,4 / mem",
                         description="Median step time (forward + backward + AdamW) and peak memory (one "
                                     "subprocess per configuration).")
     _common(tr, "outputs/bench/train.json")
@@ -56,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tr.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
     tr.add_argument("--head", default="flow", help="action head (default flow)")
     tr.add_argument("--compress-layers", default="1,2,4", help="n values for contextvla (default 1,2,4)")
-    tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2)")
+    tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2,mem)")
     tr.add_argument("--timing", choices=["interleaved", "isolated"], default=None,
                     help="interleaved: all configurations round-robin in this process (default on CPU); isolated: "
                          "each in its own subprocess (default on CUDA)")

@@ -1,4 +1,4 @@
-"""Inference latency per policy call: ``single``, ``full``, ``contextvla`` without and with the cache.
+"""Inference latency per policy call: ``single``, ``full``, ``contextvla`` and ``mem``, without and with the cache.
 
 All rows run in one process on the same weights (the modes differ only in the config, so every
 row is a view of one policy sharing its modules), with warm-up, fixed threads and the rows
@@ -9,7 +9,13 @@ interleaved rep by rep (a slow moment on a shared machine hits every row alike).
 - ``contextvla``: compression at block n, uncached ``predict_action_chunk``;
 - ``contextvla+cache``: ``inference.StreamingPolicy`` over an episode (a frame every control step,
   a call every ``n_action_steps``): the critical path of the call only; the past's preparation
-  (its frames' image tokens, ``encode_past``) is measured separately (``prepare_*``).
+  (its frames' image tokens, ``encode_past``) is measured separately (``prepare_*``);
+- ``mem``: MEM-style video memory (all frames through the vision tower's space-time layers, the
+  current frame's tokens to the VLM), uncached ``predict_action_chunk``;
+- ``mem+cache``: the same through ``StreamingPolicy``: the critical path is the vision tower on the
+  current frame attending to the past frames' cached keys/values, then single's VLM path; the
+  past's preparation (its frames' features, ``context.memory_past``) is off the path.
+  Backbones without a SigLIP tower (Qwen2.5-VL) skip the two ``mem`` rows (``skipped_rows``).
 
 A phase breakdown (vision tower, past frames through blocks < past_layers, current frame + text
 through blocks < n and >= n, expert denoising) says where each row's time goes.
@@ -34,7 +40,7 @@ from .. import context
 from ..config import ContextVLAConfig
 from ..history import FrameHistory
 
-ROWS = ("single", "full", "contextvla", "contextvla+cache")
+ROWS = ("single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache")
 OPTIONAL_ROWS = ("full+cache", "full_causal", "full_causal+cache", "drop")
 ROW_MODES = {  # what each row computes (context.BLOCK_RULES), written into every result
     "single": "single: the current frame only, the backbone's own attention",
@@ -43,6 +49,8 @@ ROW_MODES = {  # what each row computes (context.BLOCK_RULES), written into ever
     "full_causal": "full_causal: all frames through every block under the paper's causal rule (cacheable)",
     "contextvla": "contextvla: causal rule in blocks < n, context token, the backbone's own attention from n on",
     "drop": "drop: as contextvla, the past discarded at block n without a context token",
+    "mem": "mem: MEM-style video memory, every mem_temporal_every-th vision layer attends across frames per patch; "
+           "only the current frame's tokens reach the VLM (single's path)",
 }
 PAPER_TABLE5_MS = {"full": 227.2, "contextvla": 129.9, "contextvla+cache": 96.3,
                    "_note": "ContextVLA paper, Table 5: pi0, 8 frames, one A100"}
@@ -277,8 +285,11 @@ def _timer(device: torch.device) -> Callable[[], float]:
 
 
 def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at: int,
-              cached_past: context.PastCache | None = None) -> dict[str, float]:
-    """One call split into phases (ms). ``cached_past``: the streaming call (past precomputed)."""
+              cached_past: Any = None) -> dict[str, float]:
+    """One call split into phases (ms). ``cached_past``: the streaming call (past precomputed: a
+    ``context.PastCache``, or for mode="mem" the vision tower's ``TemporalCache``). For mem, ``vision``
+    is the current frame's whole tower (features + space-time layers attending to the past) plus the
+    past frames' features, and ``past_blocks`` the past frames through the tower's space-time layers."""
     cfg, bb = policy.config, policy.backbone
     now = _timer(noise.device)
     marks: dict[str, float] = {}
@@ -293,20 +304,14 @@ def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at:
             t0 = now()
             obs = policy.prepare_observation(batch)
             t1 = now()
-            images, pad = obs["images"], obs["frame_pad"]
-            if cached_past is not None or cfg.past_layers == 0:
-                images = images[:, -1:]
-            emb = context.embed_frames(bb, images)
-            t2 = now()
-            past = cached_past
-            joint = bool(cfg.past_layers) and not context.past_is_cacheable(cfg, context.native_attention(bb))
-            if cached_past is None and cfg.past_layers and not joint:
-                past = context.encode_past(bb, cfg, emb[:, :-1], pad[:, :-1])
-            t3 = now()
+            emb, past, joint, vision_ms, past_ms = _vision_and_past(policy, obs, cached_past, now)
             marks.clear()
+            t3 = now()
             text = bb.embed_text(obs["text_ids"])
-            if joint:  # the past sees the present: one sequence (its past blocks are in the current columns)
-                prefix = context.encode_joint(bb, cfg, emb, pad, text, obs["text_valid"])
+            if cfg.uses_memory:  # the history is folded into emb: single's VLM path
+                prefix = context.encode_current(bb, cfg, None, emb, text, obs["text_valid"])
+            elif joint:  # the past sees the present: one sequence (its past blocks are in the current columns)
+                prefix = context.encode_joint(bb, cfg, emb, obs["frame_pad"], text, obs["text_valid"])
             else:
                 prefix = context.encode_current(bb, cfg, past, emb[:, -1], text, obs["text_valid"])
             t4 = now()
@@ -316,9 +321,32 @@ def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at:
         if hook is not None:
             hook.remove()
     split = marks.get("split", t4)
-    return {"inputs_ms": (t1 - t0) * 1e3, "vision_ms": (t2 - t1) * 1e3, "past_blocks_ms": (t3 - t2) * 1e3,
+    return {"inputs_ms": (t1 - t0) * 1e3, "vision_ms": vision_ms, "past_blocks_ms": past_ms,
             "current_blocks_lt_n_ms": (split - t3) * 1e3, "current_blocks_ge_n_ms": (t4 - split) * 1e3,
             "expert_ms": (t5 - t4) * 1e3, "total_ms": (t5 - t0) * 1e3}
+
+
+def _vision_and_past(policy: Any, obs: dict[str, Any], cached_past: Any, now: Callable[[], float]):
+    """The vision tower and the past's work of one call: (image tokens, past, joint, vision ms, past ms)."""
+    cfg, bb = policy.config, policy.backbone
+    images, pad = obs["images"], obs["frame_pad"]
+    if cached_past is not None or (cfg.past_layers == 0 and not cfg.uses_memory):
+        images = images[:, -1:]
+    t = now()
+    if cfg.uses_memory:
+        feats = context.memory_features(bb, cfg, images)
+        t_feats = now()
+        past = cached_past if cached_past is not None else context.memory_past(bb, cfg, feats[:, :-1], pad[:, :-1])
+        t_past = now()
+        emb = context.memory_current(bb, cfg, past, feats[:, -1])  # the current frame's space-time layers
+        return emb, None, False, (t_feats - t + now() - t_past) * 1e3, (t_past - t_feats) * 1e3
+    emb = context.embed_frames(bb, images)
+    t_vision = now()
+    past = cached_past
+    joint = bool(cfg.past_layers) and not context.past_is_cacheable(cfg, context.native_attention(bb))
+    if cached_past is None and cfg.past_layers and not joint:
+        past = context.encode_past(bb, cfg, emb[:, :-1], pad[:, :-1])
+    return emb, past, joint, (t_vision - t) * 1e3, (now() - t_vision) * 1e3
 
 
 def phase_table(views: dict[str, Any], batch: dict[str, Any], noise: torch.Tensor, reps: int) -> dict[str, Any]:
@@ -331,6 +359,12 @@ def phase_table(views: dict[str, Any], batch: dict[str, Any], noise: torch.Tenso
     single_batch = _last_frame(batch)
     cases = {"single": (views["single"], single_batch, None), "full": (views["full"], batch, None),
              "contextvla": (ctx, batch, None), "contextvla+cache": (ctx, batch, cached)}
+    if "mem" in views:
+        mem = views["mem"]
+        feats = context.memory_features(mem.backbone, mem.config, obs["images"][:, :-1])
+        with torch.no_grad():
+            mem_past = context.memory_past(mem.backbone, mem.config, feats, obs["frame_pad"][:, :-1])
+        cases.update({"mem": (mem, batch, None), "mem+cache": (mem, batch, mem_past)})
     samples: dict[str, list[dict[str, float]]] = {k: [] for k in cases}
     for _ in range(reps):
         for name, (pol, bt, past) in cases.items():
@@ -339,7 +373,9 @@ def phase_table(views: dict[str, Any], batch: dict[str, Any], noise: torch.Tenso
     for name, rows in samples.items():
         out[name] = {k: sorted(r[k] for r in rows)[len(rows) // 2] for k in rows[0]}
     out["_note"] = (f"medians of {reps}; blocks split at n={split}; contextvla+cache's past_blocks are off the path "
-                    "(prepared before the call); expert = all denoising steps")
+                    "(prepared before the call); expert = all denoising steps; mem: vision = the current frame's "
+                    "whole tower (+ the past frames' features), past_blocks = the past frames through the tower's "
+                    "space-time layers (off the path for mem+cache)")
     return out
 
 
@@ -397,6 +433,11 @@ def _bench_head(base: Any, cfg: ContextVLAConfig, b: int, reps: int, warmup: int
     views = {"single": shared_view(base, mode="single", num_frames=1), "full": shared_view(base, mode="full"),
              "full_causal": shared_view(base, mode="full_causal"), "contextvla": base,
              "drop": shared_view(base, mode="drop")}
+    skipped_rows: dict[str, str] = {}
+    try:  # mode="mem" needs a SigLIP tower: Qwen2.5-VL presets skip its rows
+        views["mem"] = shared_view(base, mode="mem")
+    except ValueError as e:
+        skipped_rows.update({"mem": str(e), "mem+cache": str(e)})
     batch = _random_batch(cfg, b, seed + 1)
     noise = torch.randn(b, cfg.action_horizon, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed + 2))
     noise = noise.to(device)
@@ -406,6 +447,9 @@ def _bench_head(base: Any, cfg: ContextVLAConfig, b: int, reps: int, warmup: int
         "contextvla": UncachedRow(base, batch, noise),
         "contextvla+cache": CachedRow(base, b, noise, seed + 3, background),
     }
+    if "mem" in views:
+        rows["mem"] = UncachedRow(views["mem"], batch, noise)
+        rows["mem+cache"] = CachedRow(views["mem"], b, noise, seed + 3, background)
     for name in extra_rows:
         mode, cached = name.removesuffix("+cache"), name.endswith("+cache")
         rows[name] = (CachedRow(views[mode], b, noise, seed + 3, background) if cached
@@ -418,12 +462,14 @@ def _bench_head(base: Any, cfg: ContextVLAConfig, b: int, reps: int, warmup: int
         "num_frames": cfg.num_frames, "cameras": list(cfg.cameras), "image_size": list(cfg.image_size),
         "tokens_per_frame": context.frame_tokens(cfg), "compress_layer": cfg.compress_layer,
         "num_layers": cfg.num_layers, "frame_stride": cfg.frame_stride, "n_action_steps": cfg.n_action_steps,
+        "vision_layers": cfg.backbone.vision.num_hidden_layers,
+        "mem_temporal_layers": views["mem"].config.mem_temporal_layers if "mem" in views else None,
         "action_horizon": cfg.action_horizon, "num_inference_steps": cfg.num_inference_steps,
         "params": sum(p.numel() for p in base.parameters())},
         "row_modes": {name: ROW_MODES[name.removesuffix("+cache")] + (
             "; +cache: inference.StreamingPolicy (past prepared off the critical path)" if name.endswith("+cache")
             else "") for name in rows},
-        "rows": {}}
+        "rows": {}, "skipped_rows": skipped_rows}
     for name, r in raw.items():
         row = summarize(r["ms"])
         if r["prepare_ms"]:
@@ -476,9 +522,13 @@ def format_table(result: dict[str, Any]) -> str:
             lines.append(f"  {name:<18} {row['median_ms']:>10.1f} {row['p90_ms']:>9.1f} "
                          f"{ratio['speedup_vs_full']:>15.2f}x {ratio['vs_single']:>8.2f}x "
                          f"{'' if prep is None else f'{prep:.1f}':>9}")
-        cache = res["rows"]["contextvla+cache"]
-        lines.append(f"  cache: {cache['cache_hits']}/{cache['calls']} calls hit the prepared past; "
-                     f"max |cached - uncached| = {cache['max_abs_diff_vs_uncached']:.2e}")
+        for name in ("contextvla+cache", "mem+cache"):
+            if name in res["rows"]:
+                cache = res["rows"][name]
+                lines.append(f"  {name}: {cache['cache_hits']}/{cache['calls']} calls hit the prepared past; "
+                             f"max |cached - uncached| = {cache['max_abs_diff_vs_uncached']:.2e}")
+        for name, why in res.get("skipped_rows", {}).items():
+            lines.append(f"  {name}: skipped ({why})")
         for name, t in res["targets"].items():
             lines.append(f"  target {name}: {t['value']:.2f} ({'met' if t['met'] else 'MISSED'})")
         if "phases" in res:

@@ -1,4 +1,4 @@
-"""Training step time and peak memory: ``single``, ``full`` and ``contextvla`` at n in {1, 2, 4}.
+"""Training step time and peak memory: ``single``, ``full``, ``contextvla`` at n in {1, 2, 4} and ``mem``.
 
 One step = forward + backward + AdamW step (+ zero_grad), on a fixed random batch; the median
 over ``steps`` timed steps after ``warmup``. On CPU the configurations' steps are timed in one
@@ -37,7 +37,7 @@ MARK = "CONTEXTVLA_TRAIN_RESULT "
 def train_rows(compress_layers: Sequence[int] = (1, 2, 4)) -> list[dict[str, Any]]:
     rows = [{"name": "single", "mode": "single"}, {"name": "full", "mode": "full"}]
     rows += [{"name": f"contextvla-n{n}", "mode": "contextvla", "compress_layer": n} for n in compress_layers]
-    return rows
+    return rows + [{"name": "mem", "mode": "mem"}]  # MEM-style video memory in the vision tower
 
 
 # ----------------------------------------------------------------------------------------------
@@ -207,6 +207,12 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
         if n is not None and not 1 <= n < num_layers:
             result["skipped"][row["name"]] = f"n={n} needs 1 <= n < {num_layers} (the preset's blocks)"
             continue
+        if row["mode"] == "mem":
+            try:  # a SigLIP tower with at least one space-time layer (not Qwen2.5-VL)
+                bench_config(preset, mode="mem", frames=frames, views=views, head=head, **(overrides or {}))
+            except ValueError as e:
+                result["skipped"][row["name"]] = str(e)
+                continue
         specs.append(dict(row, preset=preset, frames=frames, views=views, batch=batch, steps=steps, warmup=warmup,
                           threads=threads, device=device, dtype=dtype, head=head, seed=seed,
                           overrides=overrides or {}))
