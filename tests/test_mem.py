@@ -62,7 +62,9 @@ def test_config_errors_name_the_problem():
     ContextVLAConfig.from_preset("tiny", mode="contextvla", mem_temporal_every=3)  # only mode="mem" uses it
 
 
-def test_one_frame_or_no_valid_past_equals_single_exactly(tiny_config):
+@pytest.mark.parametrize("pool", [1, 2])
+def test_one_frame_or_no_valid_past_equals_single_exactly(tiny_config, pool):
+    tiny_config = tiny_config.replace(backbone={"vision_pool": pool})
     mem = make(tiny_config)
     single = ContextVLAPolicy(tiny_config.replace(mode="single")).eval()
     single.load_state_dict(mem.state_dict())
@@ -110,15 +112,20 @@ def reference_tokens(policy, images, frame_pad):
         out = torch.einsum("btvhpq,btvqhd->btvphd", spatial.softmax(-1), mixed).reshape(b, t, v, n_p, heads * d)
         x = x + attn.out_proj(out)
         x = x + layer.mlp(layer.layer_norm2(x))
-    cur = tower.post_layernorm(x[:, -1])  # (B, V, P, D)
-    return bb.vlm.model.multi_modal_projector(cur).reshape(b, v * n_p, -1)
+    cur = tower.post_layernorm(x[:, -1]).flatten(0, 1)  # (B*V, P, D)
+    k = cfg.backbone.vision_pool
+    if k > 1:  # backbone.vision_pool: the mean of each k x k block of the patch grid, before the projector
+        g = int(math.isqrt(n_p))
+        cur = torch.nn.functional.avg_pool2d(cur.transpose(1, 2).reshape(-1, dim, g, g), k).flatten(2).transpose(1, 2)
+    return bb.vlm.model.multi_modal_projector(cur).reshape(b, -1, bb.hidden_size)
 
 
-@pytest.mark.parametrize("layers,every", [(2, 1), (3, 2), (4, 2)])
-def test_split_equals_the_joint_space_time_reference(tiny_config, layers, every):
+@pytest.mark.parametrize("layers,every,pool", [(2, 1, 1), (3, 2, 1), (4, 2, 1), (2, 1, 2)])
+def test_split_equals_the_joint_space_time_reference(tiny_config, layers, every, pool):
     """(2, 1): both layers space-time; (3, 2): spatial, space-time, current-only; (4, 2): the past mixes at
-    layer 1, a spatial layer between, the last space-time layer at 3."""
-    cfg = tiny_config.replace(backbone={"vision": {"num_hidden_layers": layers}}, mem_temporal_every=every)
+    layer 1, a spatial layer between, the last space-time layer at 3; pool 2: backbone.vision_pool after the tower."""
+    cfg = tiny_config.replace(backbone={"vision": {"num_hidden_layers": layers}, "vision_pool": pool},
+                              mem_temporal_every=every)
     policy = make(cfg)
     batch = random_batch(cfg)
     batch = pad_history(batch, cfg, torch.tensor([[True, False, False, False], [False, False, False, False]]))

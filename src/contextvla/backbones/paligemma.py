@@ -65,6 +65,7 @@ class PaliGemmaBackbone(VLMBackbone):
     def __init__(self, cfg: BackboneConfig, image_size: int, load_pretrained: bool = True):
         super().__init__()
         self.cfg = cfg
+        self.patch_grid = image_size // cfg.vision.patch_size  # SigLIP tokens per side (square images)
         if cfg.pretrained and load_pretrained:
             self.vlm = PaliGemmaForConditionalGeneration.from_pretrained(cfg.pretrained)
             self._check_dims(image_size)
@@ -90,19 +91,25 @@ class PaliGemmaBackbone(VLMBackbone):
         """(N, 3, H, W) in [0, 1] -> (N, P, D): SigLIP, then (``vision_pool`` > 1) the mean of each k x k
         block of its token grid, then the projector (with k = 1 exactly ``get_image_features``)."""
         model = self.vlm.model
-        dtype = model.vision_tower.embeddings.patch_embedding.weight.dtype
-        x = (pixels * 2.0 - 1.0).to(dtype)
-        k = self.cfg.vision_pool
-        if k == 1:
+        x = self._siglip_pixels(pixels)
+        if self.cfg.vision_pool == 1:
             tokens = model.get_image_features(x).pooler_output
-        else:
-            h = model.vision_tower(x).last_hidden_state  # (N, gh * gw, C), row-major grid
+            return tokens.to(self.layers[0].self_attn.q_proj.weight.dtype)  # vision may stay fp32 under bf16
+        return self._image_tokens(model.vision_tower(x).last_hidden_state)
+
+    def _siglip_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
+        """[0, 1] -> SigLIP's [-1, 1], in the tower's dtype."""
+        return (pixels * 2.0 - 1.0).to(self.vlm.model.vision_tower.embeddings.patch_embedding.weight.dtype)
+
+    def _image_tokens(self, h: torch.Tensor) -> torch.Tensor:
+        """SigLIP's output (N, gh * gw, C), row-major grid -> (``vision_pool`` > 1) the mean of each k x k
+        block -> the projector, in the language model's dtype (vision may stay fp32 under bf16)."""
+        k = self.cfg.vision_pool
+        if k > 1:
             n, _, c = h.shape
-            gh, gw = pixels.shape[2] // self.cfg.vision.patch_size, pixels.shape[3] // self.cfg.vision.patch_size
-            grid = h.transpose(1, 2).reshape(n, c, gh, gw)
+            grid = h.transpose(1, 2).reshape(n, c, self.patch_grid, self.patch_grid)
             h = torch.nn.functional.avg_pool2d(grid, k).flatten(2).transpose(1, 2)
-            tokens = model.multi_modal_projector(h)
-        return tokens.to(self.layers[0].self_attn.q_proj.weight.dtype)  # vision may stay fp32 under bf16
+        return self.vlm.model.multi_modal_projector(h).to(self.layers[0].self_attn.q_proj.weight.dtype)
 
     def visual_positions(self, batch: int, start: int, count: int, device: torch.device) -> torch.Tensor:
         """Positions of ``count`` consecutive visual tokens starting at slot ``start``: (B, count)."""
@@ -119,8 +126,7 @@ class PaliGemmaBackbone(VLMBackbone):
 
     def memory_features(self, pixels: torch.Tensor, temporal: list[int]) -> torch.Tensor:
         """(N, 3, H, W) in [0, 1] -> (N, P, Dv): the tower up to its first space-time layer (per frame)."""
-        dtype = self.vision_tower.embeddings.patch_embedding.weight.dtype
-        return siglip_memory.frame_features(self.vision_tower, (pixels * 2.0 - 1.0).to(dtype), temporal)
+        return siglip_memory.frame_features(self.vision_tower, self._siglip_pixels(pixels), temporal)
 
     def memory_past(self, feats: torch.Tensor, past_pad: torch.Tensor, temporal: list[int],
                     checkpoint: bool = False) -> siglip_memory.TemporalCache:
@@ -129,6 +135,5 @@ class PaliGemmaBackbone(VLMBackbone):
 
     def memory_current(self, feat: torch.Tensor, past: siglip_memory.TemporalCache | None, temporal: list[int],
                        checkpoint: bool = False) -> torch.Tensor:
-        """(N, P, Dv) current-frame features -> (N, P, D) projected image tokens, as ``embed_images`` returns."""
-        h = siglip_memory.encode_current(self.vision_tower, feat, past, temporal, checkpoint)
-        return self.vlm.model.multi_modal_projector(h).to(self.layers[0].self_attn.q_proj.weight.dtype)
+        """(N, P, Dv) current-frame features -> (N, P', D) image tokens (pooled, projected), as ``embed_images``."""
+        return self._image_tokens(siglip_memory.encode_current(self.vision_tower, feat, past, temporal, checkpoint))
