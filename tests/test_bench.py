@@ -117,3 +117,23 @@ def test_qwen_presets_skip_the_mem_rows_with_the_reason():
     assert "mem+cache: skipped" in latency.format_table(res)
     tr = train_step.run_train("qwen_tiny", frames=2, batch=1, steps=1, warmup=0, rows=["mem"], isolate=False, log=None)
     assert tr["rows"] == {} and "SigLIP" in tr["skipped"]["mem"]
+
+
+def test_flops_are_counted_on_the_meta_device(tmp_path, capsys):
+    from contextvla.bench import flops
+
+    out = tmp_path / "flops.json"
+    assert main(["bench", "flops", "--preset", "tiny", "--frames", "4", "--out", str(out)]) == 0
+    assert "mem+cache" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    calls, train = res["calls"], res["train"]
+    assert set(calls) == {"single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache"}
+    assert calls["full"]["flops"] > calls["contextvla"]["flops"] > calls["contextvla+cache"]["flops"] > calls["single"]["flops"]
+    # mem's critical path adds only the current frame's attention to the cached keys of its patches
+    assert calls["single"]["flops"] < calls["mem+cache"]["flops"] < calls["mem"]["flops"]
+    assert calls["mem+cache"]["prepared_flops"] > 0 and calls["mem+cache"]["cache_bytes"] > 0
+    assert set(train) == {"single", "full", "contextvla-n2", "mem"}
+    assert all(r["flops"] > r["forward_flops"] > 0 and r["saved_bytes"] > 0 for r in train.values())
+    # with one frame, mem is single: the same FLOPs
+    one = flops.run_flops("tiny", frames=1, log=None)["calls"]
+    assert one["mem"]["flops"] == one["single"]["flops"]

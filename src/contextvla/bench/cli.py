@@ -1,4 +1,4 @@
-"""``contextvla bench latency | train | data``: JSON benchmarks (a PNG bar chart next to the JSON).
+"""``contextvla bench latency | train | flops | data``: JSON benchmarks (a PNG bar chart next to latency/train).
 
 Examples::
 
@@ -6,6 +6,7 @@ Examples::
     contextvla bench latency --preset pi0 --device cuda --dtype bfloat16 --out outputs/bench/latency-pi0.json
     contextvla bench train --preset cpu-small --batch 8 --out outputs/bench/train.json
     contextvla bench data --workers 2 --out outputs/bench/data.json
+    contextvla bench flops --preset pi0 --frames 8 --out outputs/bench/flops-pi0.json   # counted, no weights
 """
 
 from __future__ import annotations
@@ -66,6 +67,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tr.add_argument("--in-process", action="store_true",
                     help="measure memory in this process too (faster; peak memory is then approximate)")
 
+    fl = sub.add_parser("flops", help="FLOPs and held bytes of a call and a train step, counted on the meta device "
+                                      "(any dims, pi0 included; no weights, no arithmetic)",
+                        description="Exact matmul/conv/attention FLOP counts of each mode's call (critical path and "
+                                    "prepared past for the cached rows) and training step, and the bytes the cache "
+                                    "and the saved activations hold; see contextvla/bench/flops.py.")
+    fl.add_argument("--preset", default="pi0", help="config preset (default pi0)")
+    fl.add_argument("--frames", type=int, default=8, help="frames per window, current included (default 8)")
+    fl.add_argument("--views", type=int, default=2, help="camera views per frame (default 2)")
+    fl.add_argument("--batch", type=int, default=1, help="samples per call (default 1)")
+    fl.add_argument("--train-batch", type=int, default=1, help="samples per training step (default 1)")
+    fl.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    fl.add_argument("--compress-layer", type=int, default=None, help="n (default: the preset's)")
+    fl.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override (as for bench latency)")
+    fl.add_argument("--out", default="outputs/bench/flops.json", help="JSON output file")
+
     da = sub.add_parser("data", help="data-loader throughput (samples/s of multi-frame windows)",
                         description="Samples/s of multi-frame, multi-camera windows through a torch DataLoader.")
     da.add_argument("--root", default=None, help="a LeRobot v3 dataset directory (default: a synthetic one)")
@@ -111,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
             return _latency(args)
         if cmd == "train":
             return _train(args)
+        if cmd == "flops":
+            return _flops(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -144,6 +163,17 @@ def _train(args: argparse.Namespace) -> int:
     print(train_step.format_table(result))
     out, png = train_step.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def _flops(args: argparse.Namespace) -> int:
+    from . import flops
+
+    result = flops.run_flops(args.preset, frames=args.frames, views=args.views, batch=args.batch,
+                             train_batch=args.train_batch, dtype=args.dtype, compress_layer=args.compress_layer,
+                             overrides=parse_overrides(args.overrides))
+    print(flops.format_table(result))
+    print(f"wrote {flops.write_outputs(result, args.out)}")
     return 0
 
 

@@ -1,0 +1,219 @@
+"""FLOPs of a policy call and of a training step, and the bytes they hold, counted on the meta device.
+
+No weights and no arithmetic: the policy is built on ``torch.device("meta")`` at any dimensions
+(``--preset pi0`` included) and the very code paths of ``context`` and the heads run on shape-only
+tensors under ``torch.utils.flop_counter.FlopCounterMode``, which counts every matmul / convolution /
+attention the call dispatches (elementwise work is not counted). So the numbers are exact counts of
+what the code asks for, independent of the machine; what they take on a given device is for
+``bench latency`` / ``bench train`` (or ``scripts/gpu_check.sh``) to measure.
+
+Call rows (one robot, ``batch`` samples): ``single``, ``full``, ``contextvla``, ``mem`` (uncached:
+every frame through the vision tower each call) and ``contextvla+cache`` / ``mem+cache`` (the
+streaming call's critical path; ``prepared``: the past's work done before the call, ``per_frame``:
+the vision work done once per arriving frame; ``cache_bytes``: what the prepared past holds).
+
+Train rows: ``single``, ``full``, ``contextvla-n<n>``, ``mem``: forward + backward FLOPs of the
+flow-matching loss, and ``saved_bytes``: the tensors autograd saves for the backward pass (the
+activations; parameters excluded, each saved tensor counted once), a lower bound of what training
+holds on top of weights, gradients and optimizer state (no allocator overhead, no temporaries).
+"""
+
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from .. import context
+from .latency import DTYPES, bench_config
+
+META = torch.device("meta")
+
+
+def _policy(cfg: Any, dtype: str):
+    from ..policy import ContextVLAPolicy
+
+    with META:
+        policy = ContextVLAPolicy(cfg, load_backbone_weights=False)
+    policy.backbone.to(DTYPES[dtype])
+    policy.head.to(DTYPES[dtype])
+    return policy
+
+
+def _inputs(cfg: Any, b: int) -> dict[str, torch.Tensor]:
+    h, w = cfg.image_size
+    t, v = cfg.num_frames, len(cfg.cameras)
+    return {"images": torch.empty(b, t, v, 3, h, w, device=META),
+            "frame_pad": torch.zeros(b, t, dtype=torch.bool, device=META),
+            "text_ids": torch.zeros(b, cfg.max_text_len, dtype=torch.long, device=META),
+            "text_valid": torch.ones(b, cfg.max_text_len, dtype=torch.bool, device=META),
+            "state": torch.empty(b, cfg.max_state_dim, device=META)}
+
+
+def _count(fn: Callable[[], Any]) -> tuple[int, Any]:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        out = fn()
+    return int(counter.get_total_flops()), out
+
+
+def _bytes(tensors) -> int:
+    return sum(t.numel() * t.element_size() for t in tensors if t is not None)
+
+
+def _noise(cfg: Any, b: int) -> torch.Tensor:
+    return torch.empty(b, cfg.action_horizon, cfg.max_action_dim, device=META)
+
+
+# ----------------------------------------------------------------------------------------------
+# a policy call
+# ----------------------------------------------------------------------------------------------
+def call_row(policy: Any, cached: bool, b: int = 1) -> dict[str, Any]:
+    """FLOPs of one call of ``policy`` (its config's mode); ``cached``: the streaming call's split."""
+    cfg, bb = policy.config, policy.backbone
+    x = _inputs(cfg, b)
+    noise = _noise(cfg, b)
+
+    def decode(prefix):
+        return policy.head.predict(bb, prefix, x["state"], noise)
+
+    with torch.no_grad():
+        if not cached:
+            flops, _ = _count(lambda: decode(context.encode(bb, cfg, x["images"], x["frame_pad"], x["text_ids"],
+                                                            x["text_valid"])))
+            return {"flops": flops}
+        text = lambda: bb.embed_text(x["text_ids"])  # noqa: E731
+        if cfg.uses_memory:
+            per_frame, feats = _count(lambda: context.memory_features(bb, cfg, x["images"]))
+            per_frame //= cfg.num_frames
+            prepared, past = _count(lambda: context.memory_past(bb, cfg, feats[:, :-1], x["frame_pad"][:, :-1]))
+            critical, _ = _count(lambda: decode(context.encode_current(
+                bb, cfg, None, context.memory_current(bb, cfg, past, context.memory_features(
+                    bb, cfg, x["images"][:, -1:])[:, 0]), text(), x["text_valid"])))
+            cache = _bytes(t for kv in past.kv for t in kv)
+            history = (cfg.num_frames - 1) * _bytes([feats[:, 0]])
+        else:
+            per_frame, emb = _count(lambda: context.embed_frames(bb, x["images"]))
+            per_frame //= cfg.num_frames
+            prepared, past = _count(lambda: context.encode_past(bb, cfg, emb[:, :-1], x["frame_pad"][:, :-1]))
+            critical, _ = _count(lambda: decode(context.encode_current(
+                bb, cfg, past, context.embed_frames(bb, x["images"][:, -1:])[:, 0], text(), x["text_valid"])))
+            cache = _bytes([t for kv in past.kv for t in kv] + [past.hidden, past.context])
+            history = (cfg.num_frames - 1) * _bytes([emb[:, 0]])
+    return {"flops": critical, "prepared_flops": prepared, "per_frame_flops": per_frame, "cache_bytes": cache,
+            "history_bytes": history}
+
+
+# ----------------------------------------------------------------------------------------------
+# a training step
+# ----------------------------------------------------------------------------------------------
+@contextmanager
+def _saved_activations(params: set[int]):
+    """Collect the tensors autograd saves for backward (not parameters, each once)."""
+    seen: dict[int, torch.Tensor] = {}
+
+    def pack(t: torch.Tensor):
+        base = t._base if t._base is not None else t
+        if id(t) not in params and id(base) not in params:
+            seen.setdefault(id(t), t)
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        yield seen
+
+
+def train_row(policy: Any, b: int) -> dict[str, Any]:
+    cfg, bb = policy.config, policy.backbone
+    x = _inputs(cfg, b)
+    actions = torch.empty(b, cfg.action_horizon, cfg.max_action_dim, device=META)
+    mask = torch.ones_like(actions)
+    params = {id(p) for p in policy.parameters()}
+    policy.train()
+    counter = FlopCounterMode(display=False)
+    with counter:
+        with _saved_activations(params) as saved:
+            prefix = context.encode(bb, cfg, x["images"], x["frame_pad"], x["text_ids"], x["text_valid"])
+            loss = policy.head.loss(bb, prefix, x["state"], actions, mask, noise=torch.empty_like(actions),
+                                    t=torch.full((b,), 0.5, device=META))
+        forward = int(counter.get_total_flops())
+        loss.backward()
+    return {"flops": int(counter.get_total_flops()), "forward_flops": forward, "saved_bytes": _bytes(saved.values()),
+            "params": sum(p.numel() for p in policy.parameters())}
+
+
+# ----------------------------------------------------------------------------------------------
+# the benchmark
+# ----------------------------------------------------------------------------------------------
+def run_flops(preset: str = "pi0", *, frames: int = 8, views: int = 2, batch: int = 1, train_batch: int = 1,
+              dtype: str = "float32", compress_layer: int | None = None, overrides: dict[str, Any] | None = None,
+              log: Callable[[str], None] | None = print) -> dict[str, Any]:
+    log = log or (lambda s: None)
+    overrides = overrides or {}
+    result: dict[str, Any] = {"benchmark": "flops", "preset": preset, "frames": frames, "views": views,
+                              "batch": batch, "train_batch": train_batch, "dtype": dtype, "overrides": overrides,
+                              "calls": {}, "train": {}, "skipped": {}}
+    base = bench_config(preset, frames=frames, views=views, compress_layer=compress_layer, **overrides)
+    calls = [("single", "single", False), ("full", "full", False), ("contextvla", "contextvla", False),
+             ("contextvla+cache", "contextvla", True), ("mem", "mem", False), ("mem+cache", "mem", True)]
+    n = base.compress_layer
+    trains = [("single", "single", None), ("full", "full", None), (f"contextvla-n{n}", "contextvla", n),
+              ("mem", "mem", None)]
+    for name, mode, cached in calls:
+        try:
+            cfg = base.replace(mode=mode, num_frames=1 if mode == "single" else frames)
+        except ValueError as e:  # e.g. mem on a Qwen2.5-VL preset
+            result["skipped"][name] = str(e)
+            continue
+        if cached and not (cfg.past_layers or cfg.uses_memory):
+            result["skipped"][name] = "no past frame to cache"
+            continue
+        log(f"  call {name}")
+        result["calls"][name] = call_row(_policy(cfg, dtype), cached, batch)
+    for name, mode, layer in trains:
+        try:
+            cfg = base.replace(mode=mode, num_frames=1 if mode == "single" else frames,
+                               **({"compress_layer": layer} if layer else {}))
+        except ValueError as e:
+            result["skipped"][f"train {name}"] = str(e)
+            continue
+        log(f"  train step {name}")
+        result["train"][name] = train_row(_policy(cfg, dtype), train_batch)
+    result["config"] = {"num_layers": base.num_layers, "compress_layer": n, "tokens_per_frame": context.frame_tokens(base),
+                        "vision_layers": base.backbone.vision.num_hidden_layers,
+                        "mem_temporal_every": base.mem_temporal_every,
+                        "num_inference_steps": base.num_inference_steps, "max_text_len": base.max_text_len}
+    return result
+
+
+def format_table(result: dict[str, Any]) -> str:
+    g = 1e9
+    lines = [f"FLOPs counted on the meta device: preset {result['preset']}, {result['frames']} frames x "
+             f"{result['views']} views, {result['dtype']} (matmul/conv/attention only)",
+             f"  {'call':<18} {'GFLOP':>10} {'x single':>9} {'prepared GFLOP':>15} {'per frame GFLOP':>16} "
+             f"{'cache MB':>9}"]
+    single = result["calls"].get("single", {}).get("flops")
+    for name, row in result["calls"].items():
+        rel = f"{row['flops'] / single:.2f}x" if single else ""
+        prep = f"{row['prepared_flops'] / g:.1f}" if "prepared_flops" in row else ""
+        frame = f"{row['per_frame_flops'] / g:.1f}" if "per_frame_flops" in row else ""
+        cache = f"{row['cache_bytes'] / 2**20:.1f}" if "cache_bytes" in row else ""
+        lines.append(f"  {name:<18} {row['flops'] / g:>10.1f} {rel:>9} {prep:>15} {frame:>16} {cache:>9}")
+    lines.append(f"  {'train step':<18} {'GFLOP':>10} {'x single':>9} {'saved activations MB':>22}")
+    single = result["train"].get("single", {}).get("flops")
+    for name, row in result["train"].items():
+        rel = f"{row['flops'] / single:.2f}x" if single else ""
+        lines.append(f"  {name:<18} {row['flops'] / g:>10.1f} {rel:>9} {row['saved_bytes'] / 2**20:>22.1f}")
+    for name, why in result["skipped"].items():
+        lines.append(f"  {name}: skipped ({why})")
+    return "\n".join(lines)
+
+
+def write_outputs(result: dict[str, Any], out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    return out
