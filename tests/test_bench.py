@@ -137,3 +137,9 @@ def test_flops_are_counted_on_the_meta_device(tmp_path, capsys):
     # with one frame, mem is single: the same FLOPs
     one = flops.run_flops("tiny", frames=1, log=None)["calls"]
     assert one["mem"]["flops"] == one["single"]["flops"]
+    # a sweep over frame counts: one result per count and a plot
+    assert main(["bench", "flops", "--preset", "tiny", "--frames", "2,4", "--out", str(tmp_path / "sweep.json")]) == 0
+    sweep = json.loads((tmp_path / "sweep.json").read_text())["sweep"]
+    assert [r["frames"] for r in sweep] == [2, 4]
+    assert sweep[0]["calls"]["mem"]["flops"] < sweep[1]["calls"]["mem"]["flops"]
+    assert (tmp_path / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -73,7 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                     "prepared past for the cached rows) and training step, and the bytes the cache "
                                     "and the saved activations hold; see contextvla/bench/flops.py.")
     fl.add_argument("--preset", default="pi0", help="config preset (default pi0)")
-    fl.add_argument("--frames", type=int, default=8, help="frames per window, current included (default 8)")
+    fl.add_argument("--frames", default="8", help="frames per window, current included (default 8); several, "
+                    "comma-separated (e.g. 2,4,8,16), give a sweep and a PNG of the costs against the frames")
     fl.add_argument("--views", type=int, default=2, help="camera views per frame (default 2)")
     fl.add_argument("--batch", type=int, default=1, help="samples per call (default 1)")
     fl.add_argument("--train-batch", type=int, default=1, help="samples per training step (default 1)")
@@ -169,11 +170,15 @@ def _train(args: argparse.Namespace) -> int:
 def _flops(args: argparse.Namespace) -> int:
     from . import flops
 
-    result = flops.run_flops(args.preset, frames=args.frames, views=args.views, batch=args.batch,
-                             train_batch=args.train_batch, dtype=args.dtype, compress_layer=args.compress_layer,
-                             overrides=parse_overrides(args.overrides))
-    print(flops.format_table(result))
-    print(f"wrote {flops.write_outputs(result, args.out)}")
+    frames = [int(f) for f in _csv(args.frames)]
+    results = [flops.run_flops(args.preset, frames=f, views=args.views, batch=args.batch,
+                               train_batch=args.train_batch, dtype=args.dtype, compress_layer=args.compress_layer,
+                               overrides=parse_overrides(args.overrides)) for f in frames]
+    for r in results:
+        print(flops.format_table(r))
+    out, png = flops.write_outputs(results[0] if len(results) == 1 else {"benchmark": "flops", "sweep": results},
+                                   args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
     return 0
 
 

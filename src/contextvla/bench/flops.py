@@ -212,8 +212,52 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(result: dict[str, Any], out: str | Path) -> Path:
+def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path | None]:
+    """The JSON; for a sweep over frame counts (``{"sweep": [...]}``) also a PNG next to it."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    return out
+    return out, plot_sweep(result["sweep"], out.with_suffix(".png")) if "sweep" in result else None
+
+
+SWEEP_LINES = (("contextvla+cache", "calls", "flops", "contextvla+cache: call (critical path)"),
+               ("mem+cache", "calls", "flops", "mem+cache: call (critical path)"),
+               ("contextvla+cache", "calls", "prepared_flops", "contextvla+cache: prepared past"),
+               ("mem+cache", "calls", "prepared_flops", "mem+cache: prepared past"),
+               ("full", "calls", "flops", "full: call"))
+
+
+def plot_sweep(sweep: list[dict[str, Any]], path: Path) -> Path:
+    """Call FLOPs (left) and training FLOPs / saved activations (right) against the number of frames."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    xs = [r["frames"] for r in sweep]
+    fig, (left, mid, right) = plt.subplots(1, 3, figsize=(14, 4))
+    for row, part, key, label in SWEEP_LINES:
+        ys = [r[part].get(row, {}).get(key) for r in sweep]
+        left.plot(xs, [y / 1e12 if y is not None else float("nan") for y in ys], "o-" if "critical" in label or
+                  "full" in label else "s--", label=label)
+    single = [r["calls"]["single"]["flops"] / 1e12 for r in sweep]
+    left.plot(xs, single, ":", color="#555", label="single")
+    left.set(xlabel="frames", ylabel="TFLOP", title="one call (matmul / attention FLOPs)")
+    trains = [k for k in sweep[-1]["train"]]
+    for k in trains:
+        mid.plot(xs, [r["train"].get(k, {}).get("flops", float("nan")) / 1e12 for r in sweep], "o-", label=k)
+        right.plot(xs, [r["train"].get(k, {}).get("saved_bytes", float("nan")) / 2**30 for r in sweep], "o-", label=k)
+    mid.set(xlabel="frames", ylabel="TFLOP", title="training step, forward + backward")
+    right.set(xlabel="frames", ylabel="GiB", title="activations saved for backward")
+    for ax in (left, mid, right):
+        ax.set_xticks(xs)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    first = sweep[0]
+    fig.suptitle(f"counted on the meta device: preset {first['preset']}, {first['views']} views, "
+                 f"batch {first['batch']} / train batch {first['train_batch']}, {first['dtype']}", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
