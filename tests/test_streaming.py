@@ -170,9 +170,10 @@ def test_bad_observations_raise_clear_errors(tiny_config):
     assert torch.equal(a, stream.predict_chunk(as_f, noise=noise[0]))
 
 
-def test_dit_head_streams_exactly(tiny_config):
+@pytest.mark.parametrize("mode", ["contextvla", "mem"])
+def test_dit_head_streams_exactly(tiny_config, mode):
     pytest.importorskip("contextvla.heads.dit")
-    policy = make(tiny_config, "contextvla", action_head="dit", dit_freeze_backbone=False)
+    policy = make(tiny_config, mode, action_head="dit", dit_freeze_backbone=False)
     obs, noise = episode(policy.config, steps=7)
     ref = run_select(policy, obs, noise)
     assert_same(run_select(StreamingPolicy(policy), obs, noise), ref)
