@@ -215,3 +215,13 @@ def test_save_load_round_trip_is_exact(tiny_config, tmp_path):
     loaded = ContextVLAPolicy.from_pretrained(tmp_path / "ckpt").eval()
     assert loaded.config.mode == "mem" and loaded.config.mem_temporal_layers == [1]
     assert torch.equal(actions(loaded, batch), ref)
+
+
+def test_fsdp_units_refuse_whole_siglip_layers_in_mem(tiny_config):
+    from contextvla.train.setup import TrainError, fsdp_units_present
+
+    names = ["SiglipEncoderLayer", "Linear"]
+    assert fsdp_units_present(ContextVLAPolicy(tiny_config), names) == names
+    with pytest.raises(TrainError, match="remove SiglipEncoderLayer from distributed.fsdp_wrap"):
+        fsdp_units_present(make(tiny_config), names)
+    assert fsdp_units_present(make(tiny_config), ["Linear"]) == ["Linear"]

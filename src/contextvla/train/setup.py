@@ -217,7 +217,14 @@ def fsdp_units_present(policy: nn.Module, names: list[str]) -> list[str]:
     """The configured FSDP unit class names that exist in this policy (accelerate rejects absent ones;
     the default list covers several backbone families)."""
     present = {type(m).__name__ for m in policy.modules()}
-    return [n for n in names if n in present]
+    units = [n for n in names if n in present]
+    cfg = getattr(policy, "config", None)
+    if cfg is not None and cfg.uses_memory and "SiglipEncoderLayer" in units:
+        # mode="mem" runs a space-time layer through the layer's norms and projections (backbones/siglip_memory.py),
+        # not its forward, so an FSDP unit around the whole layer would not gather its norms for it
+        raise TrainError("mode='mem' with distributed.strategy='fsdp': remove SiglipEncoderLayer from "
+                         "distributed.fsdp_wrap (its Linear layers stay units of their own), or use ddp")
+    return units
 
 
 def make_optimizer(policy: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
