@@ -37,8 +37,9 @@ def pad_history(batch, cfg, pad):
 
 
 def test_space_time_layers_and_temporal_embedding():
-    assert siglip_memory.temporal_layers(27, 4) == [3, 7, 11, 15, 19, 23]  # the reference on SigLIP so400m
-    assert siglip_memory.temporal_layers(2, 1) == [0, 1] and siglip_memory.temporal_layers(3, 2) == [1]
+    layers = lambda n, every: ContextVLAConfig.from_preset(  # noqa: E731
+        "tiny", mode="mem", mem_temporal_every=every, backbone={"vision": {"num_hidden_layers": n}}).mem_temporal_layers
+    assert layers(27, 4) == [3, 7, 11, 15, 19, 23] and layers(2, 1) == [0, 1] and layers(3, 2) == [1]
     e = siglip_memory.temporal_embedding(4, 6, "cpu", torch.float32)
     assert e.shape == (4, 6) and torch.equal(e[-1], torch.zeros(6))  # e(0) = 0: the current frame is unchanged
     t, j = -3.0, 1  # the oldest of 4 frames, second frequency

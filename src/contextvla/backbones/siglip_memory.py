@@ -49,12 +49,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-def temporal_layers(num_layers: int, every: int) -> list[int]:
-    """Indices of the space-time layers: every ``every``-th layer, counting from 1."""
-    if every < 1:
-        raise ValueError(f"mem_temporal_every={every} must be >= 1")
-    return [i for i in range(num_layers) if (i + 1) % every == 0]
-
 
 def temporal_embedding(num_frames: int, dim: int, device: torch.device | str, dtype: torch.dtype) -> torch.Tensor:
     """(num_frames, dim): e(t - (T-1)) for t = 0..T-1, oldest first; the last row (the current frame) is 0."""
@@ -75,25 +69,18 @@ class TemporalCache:
 
     kv: list[tuple[torch.Tensor, torch.Tensor]]  # per space-time layer: keys, values (N, P, H, S, d)
     valid: torch.Tensor  # (N, S) bool: the past frame is real (not episode-start padding)
-    num_frames: int  # T = S + 1, the window the temporal embedding was computed for
 
 
 # ----------------------------------------------------------------------------------------------
 # one space-time layer, split at its attention
 # ----------------------------------------------------------------------------------------------
-def _project(layer: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """layer_norm1 + q/k/v of ``x`` (..., P, D) -> three (..., P, H, d)."""
+def _project(layer: nn.Module, x: torch.Tensor, queries: bool = True) -> tuple[torch.Tensor, ...]:
+    """layer_norm1 + q/k/v of ``x`` (..., P, D) -> (q, k, v), or (k, v) without ``queries``, each (..., P, H, d)."""
     attn = layer.self_attn
     x = layer.layer_norm1(x)
     shape = (*x.shape[:-1], attn.num_heads, attn.head_dim)
-    return attn.q_proj(x).view(shape), attn.k_proj(x).view(shape), attn.v_proj(x).view(shape)
-
-
-def _keys_values(layer: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    attn = layer.self_attn
-    x = layer.layer_norm1(x)
-    shape = (*x.shape[:-1], attn.num_heads, attn.head_dim)
-    return attn.k_proj(x).view(shape), attn.v_proj(x).view(shape)
+    kv = (attn.k_proj(x).view(shape), attn.v_proj(x).view(shape))
+    return (attn.q_proj(x).view(shape), *kv) if queries else kv
 
 
 def _dropout(layer: nn.Module) -> float:
@@ -187,14 +174,14 @@ def encode_past(vision: nn.Module, feats: torch.Tensor, past_pad: torch.Tensor, 
     for i in range(temporal[0], temporal[-1] + 1):
         layer = layers[i]
         if i == temporal[-1]:  # the past frames leave after this layer: only their keys/values are needed
-            k, v = _keys_values(layer, h + emb[None, :, None, :])
+            k, v = _project(layer, h + emb[None, :, None, :], queries=False)
             kv.append((_by_patch(k), _by_patch(v)))
         elif i in temporal:
             h, k, v = _checkpointed(lambda h, layer=layer: _past_step(layer, h, emb, allow), h, checkpoint=checkpoint)
             kv.append((k, v))
         else:
             h = layer(h.flatten(0, 1), None).view(n, s, p, dim)
-    return TemporalCache(kv=kv, valid=valid, num_frames=s + 1)
+    return TemporalCache(kv=kv, valid=valid)
 
 
 def encode_current(vision: nn.Module, feat: torch.Tensor, past: TemporalCache | None, temporal: list[int],
