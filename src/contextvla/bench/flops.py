@@ -220,11 +220,17 @@ def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path |
     return out, plot_sweep(result["sweep"], out.with_suffix(".png")) if "sweep" in result else None
 
 
-SWEEP_LINES = (("contextvla+cache", "calls", "flops", "contextvla+cache: call (critical path)"),
-               ("mem+cache", "calls", "flops", "mem+cache: call (critical path)"),
-               ("contextvla+cache", "calls", "prepared_flops", "contextvla+cache: prepared past"),
-               ("mem+cache", "calls", "prepared_flops", "mem+cache: prepared past"),
-               ("full", "calls", "flops", "full: call"))
+SWEEP_LINES = (("contextvla", "flops", "-", "contextvla: uncached call"),
+               ("mem", "flops", "-", "mem: uncached call"),
+               ("contextvla+cache", "flops", "--", "contextvla+cache: call (critical path)"),
+               ("mem+cache", "flops", "--", "mem+cache: call (critical path)"),
+               ("contextvla+cache", "prepared_flops", ":", "contextvla+cache: prepared past"),
+               ("mem+cache", "prepared_flops", ":", "mem+cache: prepared past"))
+COLORS = {"single": "#555555", "full": "C1", "contextvla": "C2", "mem": "C3"}
+
+
+def _color(name: str) -> str:
+    return COLORS.get(name.split("+")[0].split("-n")[0], "C0")
 
 
 def plot_sweep(sweep: list[dict[str, Any]], path: Path) -> Path:
@@ -236,17 +242,17 @@ def plot_sweep(sweep: list[dict[str, Any]], path: Path) -> Path:
 
     xs = [r["frames"] for r in sweep]
     fig, (left, mid, right) = plt.subplots(1, 3, figsize=(14, 4))
-    for row, part, key, label in SWEEP_LINES:
-        ys = [r[part].get(row, {}).get(key) for r in sweep]
-        left.plot(xs, [y / 1e12 if y is not None else float("nan") for y in ys], "o-" if "critical" in label or
-                  "full" in label else "s--", label=label)
-    single = [r["calls"]["single"]["flops"] / 1e12 for r in sweep]
-    left.plot(xs, single, ":", color="#555", label="single")
-    left.set(xlabel="frames", ylabel="TFLOP", title="one call (matmul / attention FLOPs)")
-    trains = [k for k in sweep[-1]["train"]]
-    for k in trains:
-        mid.plot(xs, [r["train"].get(k, {}).get("flops", float("nan")) / 1e12 for r in sweep], "o-", label=k)
-        right.plot(xs, [r["train"].get(k, {}).get("saved_bytes", float("nan")) / 2**30 for r in sweep], "o-", label=k)
+    for row, key, style, label in SWEEP_LINES:  # full is left out: at 8 frames it is 7.5x single
+        ys = [r["calls"].get(row, {}).get(key) for r in sweep]
+        left.plot(xs, [y / 1e12 if y is not None else float("nan") for y in ys], style, marker="o",
+                  color=_color(row), label=label)
+    left.plot(xs, [r["calls"]["single"]["flops"] / 1e12 for r in sweep], "-", color=_color("single"), label="single")
+    left.set(xlabel="frames", ylabel="TFLOP", title="one call (matmul / attention FLOPs; full off the chart)")
+    for k in sweep[-1]["train"]:
+        mid.plot(xs, [r["train"].get(k, {}).get("flops", float("nan")) / 1e12 for r in sweep], "o-",
+                 color=_color(k), label=k)
+        right.plot(xs, [r["train"].get(k, {}).get("saved_bytes", float("nan")) / 2**30 for r in sweep], "o-",
+                   color=_color(k), label=k)
     mid.set(xlabel="frames", ylabel="TFLOP", title="training step, forward + backward")
     right.set(xlabel="frames", ylabel="GiB", title="activations saved for backward")
     for ax in (left, mid, right):
