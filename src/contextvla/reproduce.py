@@ -3,15 +3,19 @@
 For every built-in task (``pnp-twice``, ``cover-stack``, ``clench``, ``pick-place``):
 
 1. generate scripted demonstrations (``out/data/<task>``);
-2. train ``single``, ``full`` (8 frames), ``contextvla`` (8 frames, n=2) and ``drop`` (8 frames,
-   n=2) through ``python -m contextvla train`` subprocesses, ``--jobs`` at a time across tasks
-   (``out/runs/<task>/<run>``); on ``pnp-twice`` also the Table 7 ablation: ContextVLA with 2 / 4
-   frames (n=2) and with n=1 / 3 / 4 (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one; n=3
-   is not in the paper (1, 2, 4 of 18 blocks): it is the deepest n the 4-block ``demo`` policy takes;
+2. train ``single``, ``full`` (8 frames), ``contextvla`` (8 frames, n=2), ``drop`` (8 frames,
+   n=2) and ``mem`` (8 frames, MEM-style video memory in the vision tower) through ``python -m
+   contextvla train`` subprocesses, ``--jobs`` at a time across tasks (``out/runs/<task>/<run>``);
+   on ``pnp-twice`` also the Table 7 ablation: ContextVLA with 2 / 4 frames (n=2) and with n=1 / 3 / 4
+   (8 frames) -- the 8-frame n=2 run is the ``contextvla`` one; n=3 is not in the paper (1, 2, 4 of
+   18 blocks): it is the deepest n the 4-block ``demo`` policy takes -- and ``mem`` with 2 / 4 frames
+   (the history-length comparison of the two ways to give the policy a history);
 3. as soon as a task's last run is trained (the other job slots go on training), evaluate its runs
-   on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``);
+   on the same seeds (``out/eval/<task>``; exact McNemar p-values vs ``single``, and for ``mem``
+   also vs ``contextvla`` with the same frames);
 4. write ``results.md`` (Table 4: methods x tasks; Table 7: the ablation with train time and ms
-   per inference call), ``results.json``, ``table4.png``, ``table7.png`` and the training curves.
+   per inference call; the history-length table, contextvla vs mem), ``results.json``,
+   ``table4.png``, ``table7.png``, ``history.png`` and the training curves.
 
 Every stage is skipped when its output exists (a dataset, a run's ``final/`` checkpoint, a run's
 evaluation), so an interrupted reproduction resumes where it stopped; ``--fresh`` starts over.
@@ -25,7 +29,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import shutil
 import sys
 import time
@@ -33,12 +36,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from . import reproduce_report as report
 from .experiments import (
     TrainRun,
     TrainRunError,
     evaluated,
     plot_training_curves,
-    rate_cell,
     read_json,
     train_command,
 )
@@ -46,7 +49,7 @@ from .experiments import (
 SUITES: dict[str, tuple[str, ...]] = {"nonmarkov": ("pnp-twice", "cover-stack", "clench", "pick-place")}
 PARTIAL = {"pnp-twice": "placed on B", "cover-stack": "cube covered", "clench": "one close-open cycle",
            "pick-place": "cube lifted"}
-METHODS = ("single", "full", "contextvla", "drop")  # Table 4 rows
+METHODS = ("single", "full", "contextvla", "drop", "mem")  # Table 4 rows
 METHOD_NOTES = {  # what each row computes (context.BLOCK_RULES); written under Table 4
     "single": "the current frame only, the backbone's own attention",
     "full": "8 frames through every block with the backbone's own attention (bidirectional over all frames and "
@@ -54,7 +57,14 @@ METHOD_NOTES = {  # what each row computes (context.BLOCK_RULES); written under 
     "contextvla": "8 frames, the paper's causal rule in blocks < n = 2, one context token, the backbone's own "
                   "attention from block n on",
     "drop": "as contextvla, the past discarded at block n without a context token",
+    "mem": "8 frames through the vision tower with MEM's frame-causal space-time attention (LeRobot pi05's visual "
+           "memory) in both of its 2 layers (mem_temporal_every=1), only the current frame's tokens reach the VLM, "
+           "which then runs single's path",
 }
+# Both budgets' policies (demo, small) have 2-layer vision towers: the reference's every-4th layer would give
+# no space-time layer; 1 makes both layers attend across frames (2 would keep one, the last).
+MEM_TEMPORAL_EVERY = 1
+HISTORY = (2, 4, 8)  # the history-length comparison on the ablation task: contextvla (n=2) vs mem
 ABLATION_TASK = "pnp-twice"
 ABLATION = [(2, 2), (4, 2), (8, 2), (8, 1), (8, 2), (8, 3), (8, 4)]  # Table 7 rows: (frames, n)
 EVAL_SEED = 10_000  # evaluation episode i of every policy uses seed EVAL_SEED + --seed + i
@@ -104,6 +114,7 @@ class Plan:
     tasks: list[str]
     runs: list[Run]  # deduplicated, in training order (Table 4 methods first)
     ablation: list[tuple[int, int, str]]  # Table 7 rows: (frames, n, run name); empty without the ablation task
+    history: list[tuple[int, str, str]] = field(default_factory=list)  # (frames, contextvla run, mem run) rows
     skipped: dict[str, str] = field(default_factory=dict)  # run key -> why this budget cannot train it
 
 
@@ -115,7 +126,13 @@ def method_overrides(mode: str, frames: int = 8, n: int = 2) -> tuple[str, ...]:
     if mode == "single":
         return ("policy.mode=single",)
     out = (f"policy.mode={mode}", f"policy.num_frames={frames}")
+    if mode == "mem":
+        return out + (f"policy.mem_temporal_every={MEM_TEMPORAL_EVERY}",)
     return out + (f"policy.compress_layer={n}",) if mode in ("contextvla", "drop") else out
+
+
+def mem_name(frames: int) -> str:
+    return "mem" if frames == 8 else f"mem-f{frames}"
 
 
 def ablation_name(frames: int, n: int) -> str:
@@ -128,6 +145,7 @@ def task_candidates(task: str) -> list[tuple[str, tuple[str, ...]]]:
     runs = [(m, method_overrides(m)) for m in METHODS]
     if task == ABLATION_TASK:
         runs += [(ablation_name(f, n), method_overrides("contextvla", f, n)) for f, n in ABLATION]
+        runs += [(mem_name(f), method_overrides("mem", f)) for f in HISTORY]
     return runs
 
 
@@ -159,6 +177,7 @@ def build_plan(suite: str = "nonmarkov", tasks: list[str] | None = None, only: l
         raise ReproduceError(f"unknown run name(s) {bad} in --only; valid names: {', '.join(run_names(suite))}")
     runs: list[Run] = []
     ablation: list[tuple[int, int, str]] = []
+    history: list[tuple[int, str, str]] = []
     for task in tasks:
         seen: dict[tuple[str, ...], str] = {}  # identical overrides -> one run (the first name)
         for name, overrides in task_candidates(task):
@@ -173,9 +192,12 @@ def build_plan(suite: str = "nonmarkov", tasks: list[str] | None = None, only: l
             rows = [(f, n, seen[tuple(sorted(method_overrides("contextvla", f, n)))]) for f, n in ABLATION]
             if any(name in have for _, _, name in rows):
                 ablation = [(f, n, name if name in have else "") for f, n, name in rows]
+            pairs = [(f, ablation_name(f, 2), mem_name(f)) for f in HISTORY]
+            if any(c in have or m in have for _, c, m in pairs):
+                history = [(f, c if c in have else "", m if m in have else "") for f, c, m in pairs]
     if not runs:
         raise ReproduceError(f"--only {','.join(only)} selects no run of the task(s) {', '.join(tasks)}")
-    return Plan(tasks, runs, ablation)
+    return Plan(tasks, runs, ablation, history)
 
 
 def check_plan(plan: Plan, budget: Budget, extra: list[str]) -> None:
@@ -395,7 +417,8 @@ def collect(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wal
                                "skipped": plan.skipped.get(run.key), "run_dir": str(run_dir),
                                "train_s": read_json(run_dir / "train_time.json").get("seconds")}
         cfg = read_json(run_dir / "final" / "config.json")
-        rec["policy"] = {k: cfg.get(k) for k in ("preset", "mode", "num_frames", "frame_stride", "compress_layer")
+        rec["policy"] = {k: cfg.get(k) for k in ("preset", "mode", "num_frames", "frame_stride", "compress_layer",
+                                                 "mem_temporal_every")
                          } if cfg else None
         ev = read_json(eval_json)
         if ev and ev.get("seeds") == seeds:
@@ -409,183 +432,42 @@ def collect(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wal
         if "_successes" in rec and base is not None and base is not rec and "_successes" in base \
                 and len(base["_successes"]) == len(rec["_successes"]):
             rec["p_vs_single"] = mcnemar_exact_p(base["_successes"], rec["_successes"])
+        rival = next((r for r in records if r["task"] == rec["task"] and r["name"] == _contextvla_of(rec["name"])),
+                     None)  # mem: the contextvla run with the same frames
+        if "_successes" in rec and rival is not None and "_successes" in rival \
+                and len(rival["_successes"]) == len(rec["_successes"]):
+            rec["p_vs_contextvla"] = mcnemar_exact_p(rival["_successes"], rec["_successes"])
     for rec in records:
         rec.pop("_successes", None)
     train = [r["train_s"] for r in records if r.get("train_s") is not None]
     evals = [r["eval_wall_s"] for r in records if r.get("eval_wall_s") is not None]
     return {"suite": args.suite, "budget": asdict(budget), "seed": args.seed, "eval_seeds": [seeds[0], seeds[-1]],
             "extra_overrides": list(args.overrides), "tasks": plan.tasks, "runs": records,
+            "methods": list(METHODS), "method_notes": dict(METHOD_NOTES), "ablation_task": ABLATION_TASK,
+            "partial": {t: PARTIAL.get(t, "as the task defines it") for t in plan.tasks},
             "ablation": [{"frames": f, "n": n, "run": name} for f, n, name in plan.ablation],
+            "history": [{"frames": f, "contextvla": c, "mem": m} for f, c, m in plan.history],
             "wall_s": wall_s, "train_s_total": sum(train), "eval_s_total": sum(evals)}
 
 
-def _cell(rec: dict | None, key: str = "success", ci: bool = False) -> str:
-    if rec is None:
-        return "-"
-    if rec.get("skipped"):
-        return "n/a"
-    return rate_cell(rec[key], ci=ci) if key in rec else "-"
-
-
-def _find(results: dict, task: str, name: str) -> dict | None:
-    return next((r for r in results["runs"] if r["task"] == task and r["name"] == name), None)
-
-
-def table4_markdown(results: dict) -> str:
-    """Methods x tasks (+ average): success and partial success, ``k/n (rate%)``."""
-    tasks = results["tasks"]
-    lines = ["| method | " + " | ".join(tasks) + " | average |", "|---" * (len(tasks) + 2) + "|"]
-    for m in METHODS:
-        cells, rates = [], {"success": [], "partial_success": []}
-        for t in tasks:
-            rec = _find(results, t, m)
-            cell = _cell(rec)
-            if rec is not None and "success" in rec:
-                cell += f"; partial {_cell(rec, 'partial_success')}"
-                for k, values in rates.items():
-                    values.append(rec[k]["rate"])
-            cells.append(cell)
-        if rates["success"]:
-            avg = (f"{100 * sum(rates['success']) / len(rates['success']):.0f}%; partial "
-                   f"{100 * sum(rates['partial_success']) / len(rates['partial_success']):.0f}%")
-            avg += f" ({len(rates['success'])} of {len(tasks)} tasks)" if len(rates["success"]) < len(tasks) else ""
-        else:
-            avg = "-"
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {avg} |")
-    return "\n".join(lines)
-
-
-def table7_markdown(results: dict) -> str:
-    """The ablation on pnp-twice: one row per (frames, n)."""
-    lines = ["| frames | n | run | success | partial | train time | ms per inference call |",
-             "|---|---|---|---|---|---|---|"]
-    for row in results["ablation"]:
-        rec = _find(results, ABLATION_TASK, row["run"]) if row["run"] else None
-        train = f"{rec['train_s'] / 60:.1f} min" if rec and rec.get("train_s") is not None else "-"
-        ms = f"{rec['ms_per_call']:.1f}" if rec and rec.get("ms_per_call") is not None else "-"
-        name = (row["run"] or "-") + (" (not trained: see below)" if rec and rec.get("skipped") else "")
-        lines.append(f"| {row['frames']} | {row['n']} | {name} | {_cell(rec, ci=True)} | "
-                     f"{_cell(rec, 'partial_success', ci=True)} | {train} | {ms} |")
-    return "\n".join(lines)
-
-
-def _p(p: float) -> str:
-    return f"{p:.3f}" if p >= 0.001 else "<0.001"
-
-
-def markdown(results: dict) -> str:
-    b = results["budget"]
-    s0, s1 = results["eval_seeds"]
-    parts = [f"# contextvla reproduce --suite {results['suite']} (budget {b['name']})", "",
-             f"Train preset `{b['preset']}`, {b['episodes']} scripted demonstrations per task, {b['steps']} steps, "
-             f"batch {b['batch_size']}, {b['eval_episodes']} evaluation episodes per run (seeds {s0}..{s1}, the same "
-             f"for every run of a task)" + (f", extra settings `{' '.join(results['extra_overrides'])}`"
-                                           if results["extra_overrides"] else "") + ".", "",
-             "## Table 4: success rate on the built-in tasks", "",
-             "Each cell: success k/n (rate); partial success k/n (rate). Average: mean rate over the tasks.", "",
-             table4_markdown(results), "",
-             "Rows: " + "; ".join(f"`{m}`: {METHOD_NOTES[m]}" for m in METHODS) + ".", "",
-             "Partial success: " + "; ".join(f"{t}: {PARTIAL.get(t, 'as the task defines it')}"
-                                            for t in results["tasks"]) + "."]
-    pvals = [f"{r['task']} {r['name']} {_p(r['p_vs_single'])}" for r in results["runs"] if "p_vs_single" in r]
-    if pvals:
-        parts += ["", "Exact McNemar p-value of the success outcomes vs `single` (paired seeds): "
-                  + ", ".join(pvals) + "."]
-    if results["ablation"]:
-        parts += ["", f"## Table 7: ablation on {ABLATION_TASK}", "",
-                  ("ContextVLA with 2 / 4 / 8 frames (n = 2) and with the context token at block n = 1 / 2 / 3 / 4 "
-                   "(8 frames); success and partial success with 95% Wilson intervals; train time of the run; "
-                   "median ms per inference call (a call that computes a new action chunk)."), "",
-                  table7_markdown(results)]
-    skipped = [f"- {r['task']} {r['name']}: {r['skipped']}" for r in results["runs"] if r.get("skipped")]
-    if skipped:
-        parts += ["", "Not trained (the budget's policy cannot build them):", "", *skipped]
-    parts += ["", (f"Wall time of this invocation {results['wall_s'] / 60:.1f} min (stages reused from earlier "
-                   f"invocations are not in it); training {results['train_s_total'] / 60:.1f} min and evaluation "
-                   f"{results['eval_s_total'] / 60:.1f} min summed over the runs."), "",
-              (f"Plots: `table4.png`{', `table7.png`' if results['ablation'] else ''}, `training_curves_<task>.png`; "
-               "per task: `eval/<task>/comparison.md` (and `.png`).")]
-    return "\n".join(parts) + "\n"
+def _contextvla_of(name: str) -> str | None:
+    """The contextvla run a mem run is compared with (same frames), else None."""
+    frames = next((f for f in HISTORY if mem_name(f) == name), None)
+    return None if frames is None else ablation_name(frames, 2)
 
 
 def write_report(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wall_s: float) -> str:
     results = collect(out, plan, budget, args, wall_s)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    md = markdown(results)
+    md = report.markdown(results)
     (out / "results.md").write_text(md)
-    plot_table4(results, out / "table4.png")
+    report.plot_table4(results, out / "table4.png")
     if results["ablation"]:
-        plot_table7(results, out / "table7.png")
+        report.plot_table7(results, out / "table7.png")
+    if results["history"]:
+        report.plot_history(results, out / "history.png")
     for task in plan.tasks:
         dirs = [out / "runs" / task / r.name for r in plan.runs if r.task == task]
         if any((d / "metrics.jsonl").is_file() for d in dirs):
             plot_training_curves(out / f"training_curves_{task}.png", dirs, title=f"training on {task}")
     return md
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_table4(results: dict, path: Path) -> Path:
-    """Grouped bars per task: one bar per method, success (top) and partial success (bottom), 95% CI."""
-    import numpy as np
-
-    plt = _plt()
-    tasks = results["tasks"]
-    x, width = np.arange(len(tasks)), 0.8 / len(METHODS)
-    fig, axes = plt.subplots(2, 1, figsize=(max(6, 1.8 * len(tasks) + 2), 6), sharex=True)
-    for ax, key, label in zip(axes, ("success", "partial_success"), ("success (%)", "partial success (%)")):
-        for i, m in enumerate(METHODS):
-            recs = [_find(results, t, m) for t in tasks]
-            vals = [r[key] if r and key in r else None for r in recs]
-            rate = [100 * v["rate"] if v else math.nan for v in vals]
-            err = [[100 * (v["rate"] - v["ci95"][0]) if v else 0 for v in vals],
-                   [100 * (v["ci95"][1] - v["rate"]) if v else 0 for v in vals]]
-            ax.bar(x + (i - (len(METHODS) - 1) / 2) * width, rate, width, yerr=err, capsize=3, label=m,
-                   error_kw={"elinewidth": 1, "ecolor": "#333"})
-        ax.set_ylabel(label)
-        ax.set_ylim(0, 105)
-        ax.grid(axis="y", alpha=0.3)
-    axes[0].legend(fontsize=8, ncol=len(METHODS), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
-    fig.suptitle(f"{results['suite']} ({results['budget']['name']} budget): 95% Wilson intervals")
-    axes[1].set_xticks(x, tasks)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-def plot_table7(results: dict, path: Path) -> Path:
-    """The ablation: success / partial success (and ms per call, right axis) against frames and against n."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for ax, (xkey, fixed, xlabel) in zip(axes, (("frames", ("n", 2), "frames (n = 2)"),
-                                                 ("n", ("frames", 8), "n: context token at block (8 frames)"))):
-        rows = [r for r in results["ablation"] if r[fixed[0]] == fixed[1]]
-        recs = [_find(results, ABLATION_TASK, r["run"]) if r["run"] else None for r in rows]
-        xs = [r[xkey] for r in rows]
-        for key, style in (("success", "o-"), ("partial_success", "s--")):
-            ax.plot(xs, [100 * r[key]["rate"] if r and key in r else math.nan for r in recs], style,
-                    label=key.replace("_", " "))
-        twin = ax.twinx()
-        twin.plot(xs, [r.get("ms_per_call") if r and r.get("ms_per_call") is not None else math.nan for r in recs],
-                  "^:", color="#888", label="ms per call (right)")
-        twin.set_ylabel("ms per inference call", color="#666")
-        handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
-        ax.set_xticks(xs)
-        ax.set_xlabel(xlabel)
-        ax.set_ylim(0, 105)
-        ax.set_ylabel("rate (%)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(handles=handles, fontsize=8, loc="upper left")
-    fig.suptitle(f"ablation on {ABLATION_TASK} ({results['budget']['name']} budget)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path

@@ -1,4 +1,4 @@
-"""``contextvla bench latency | train | data``: JSON benchmarks (a PNG bar chart next to the JSON).
+"""``contextvla bench latency | train | flops | data``: JSON benchmarks (a PNG bar chart next to latency/train).
 
 Examples::
 
@@ -6,6 +6,7 @@ Examples::
     contextvla bench latency --preset pi0 --device cuda --dtype bfloat16 --out outputs/bench/latency-pi0.json
     contextvla bench train --preset cpu-small --batch 8 --out outputs/bench/train.json
     contextvla bench data --workers 2 --out outputs/bench/data.json
+    contextvla bench flops --preset pi0 --frames 8 --out outputs/bench/flops-pi0.json   # counted, no weights
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCH")
-    lat = sub.add_parser("latency", help="milliseconds per policy call: single / full / contextvla / contextvla+cache",
+    lat = sub.add_parser("latency", help="milliseconds per policy call: single / full / contextvla / contextvla+cache / "
+                                         "mem / mem+cache",
                          description="Median and p90 ms per policy call (same process, same weights).")
     _common(lat, "outputs/bench/latency.json")
     lat.add_argument("--reps", type=int, default=20, help="timed calls per row (default 20)")
@@ -47,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lat.add_argument("--no-phases", action="store_true", help="skip the per-phase breakdown")
     lat.add_argument("--phase-reps", type=int, default=None, help="reps of the phase breakdown (default max(5, reps/2))")
 
-    tr = sub.add_parser("train", help="training step time and peak memory: single / full / contextvla n=1,2,4",
+    tr = sub.add_parser("train", help="training step time and peak memory: single / full / contextvla n=1,2,4 / mem",
                         description="Median step time (forward + backward + AdamW) and peak memory (one "
                                     "subprocess per configuration).")
     _common(tr, "outputs/bench/train.json")
@@ -56,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tr.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
     tr.add_argument("--head", default="flow", help="action head (default flow)")
     tr.add_argument("--compress-layers", default="1,2,4", help="n values for contextvla (default 1,2,4)")
-    tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2)")
+    tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2,mem)")
     tr.add_argument("--timing", choices=["interleaved", "isolated"], default=None,
                     help="interleaved: all configurations round-robin in this process (default on CPU); isolated: "
                          "each in its own subprocess (default on CUDA)")
@@ -64,6 +66,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     "timing is interleaved (default 2)")
     tr.add_argument("--in-process", action="store_true",
                     help="measure memory in this process too (faster; peak memory is then approximate)")
+
+    fl = sub.add_parser("flops", help="FLOPs and held bytes of a call and a train step, counted on the meta device "
+                                      "(any dims, pi0 included; no weights, no arithmetic)",
+                        description="Exact matmul/conv/attention FLOP counts of each mode's call (critical path and "
+                                    "prepared past for the cached rows) and training step, and the bytes the cache "
+                                    "and the saved activations hold; see contextvla/bench/flops.py.")
+    fl.add_argument("--preset", default="pi0", help="config preset (default pi0)")
+    fl.add_argument("--frames", default="8", help="frames per window, current included (default 8); several, "
+                    "comma-separated (e.g. 2,4,8,16), give a sweep and a PNG of the costs against the frames")
+    fl.add_argument("--views", type=int, default=2, help="camera views per frame (default 2)")
+    fl.add_argument("--batch", type=int, default=1, help="samples per call (default 1)")
+    fl.add_argument("--train-batch", type=int, default=1, help="samples per training step (default 1)")
+    fl.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    fl.add_argument("--compress-layer", type=int, default=None, help="n (default: the preset's)")
+    fl.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override (as for bench latency)")
+    fl.add_argument("--out", default="outputs/bench/flops.json", help="JSON output file")
 
     da = sub.add_parser("data", help="data-loader throughput (samples/s of multi-frame windows)",
                         description="Samples/s of multi-frame, multi-camera windows through a torch DataLoader.")
@@ -110,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
             return _latency(args)
         if cmd == "train":
             return _train(args)
+        if cmd == "flops":
+            return _flops(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -142,6 +163,21 @@ def _train(args: argparse.Namespace) -> int:
         memory_steps=args.memory_steps, seed=args.seed, overrides=parse_overrides(args.overrides))
     print(train_step.format_table(result))
     out, png = train_step.write_outputs(result, args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def _flops(args: argparse.Namespace) -> int:
+    from . import flops
+
+    frames = [int(f) for f in _csv(args.frames)]
+    results = [flops.run_flops(args.preset, frames=f, views=args.views, batch=args.batch,
+                               train_batch=args.train_batch, dtype=args.dtype, compress_layer=args.compress_layer,
+                               overrides=parse_overrides(args.overrides)) for f in frames]
+    for r in results:
+        print(flops.format_table(r))
+    out, png = flops.write_outputs(results[0] if len(results) == 1 else {"benchmark": "flops", "sweep": results},
+                                   args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
     return 0
 
