@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("contextvla.eval.cli", "evaluate a checkpoint / expert / random policy on a task"),
     "bench": ("contextvla.bench.cli", "latency, training and data-loader benchmarks (JSON output)"),
     "serve": ("contextvla.serve.cli", "serve a policy over websockets (openpi protocol)"),
+    "export": ("contextvla.export", "write a plain policy directory from a checkpoint (--merge: fold LoRA in)"),
     "fit-fast": ("contextvla.tokenizers.cli", "fit a FAST action tokenizer on a dataset's action chunks"),
     "reproduce": ("contextvla.reproduce", "train and evaluate the paper-style table on the built-in tasks"),
     "demo": ("contextvla.demo", "the quickstart: ContextVLA vs single-frame on pnp-twice (or --task)"),

@@ -247,10 +247,18 @@ class ContextVLAPolicy(nn.Module):
     # persistence
     # ------------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
+        if any(".lora_A." in n for n, _ in self.named_parameters()):
+            raise ValueError("this policy carries LoRA adapters: save them with contextvla.adapters.save_adapter_dir "
+                             "(what the trainer writes) or fold them in first with contextvla.adapters.merge_lora")
+        d = self.save_metadata(directory)
+        save_model(self, str(d / WEIGHTS_NAME))
+        return d
+
+    def save_metadata(self, directory: str | Path) -> Path:
+        """Everything of a policy directory but the weights: config, normalization stats, head assets."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.config.to_json(d / CONFIG_NAME)
-        save_model(self, str(d / WEIGHTS_NAME))
         if hasattr(self.head, "save_assets"):  # e.g. the FAST tokenizer
             self.head.save_assets(d)
         if self.normalizer.stats:
@@ -275,6 +283,12 @@ class ContextVLAPolicy(nn.Module):
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> "ContextVLAPolicy":
         d = Path(directory)
+        from .adapters import is_adapter_dir
+
+        if is_adapter_dir(d):  # a LoRA checkpoint: its base rebuilt and checked, the adapters added (needs peft)
+            from .adapters import load_adapter_dir
+
+            return load_adapter_dir(d, map_location=map_location, **overrides)
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (d / name).is_file():
                 raise FileNotFoundError(f"{d / name} not found: not a contextvla checkpoint directory")

@@ -4,6 +4,8 @@ Layout of ``<run>/checkpoints/step_00000010/`` (a policy directory: ``ContextVLA
 opens it as it is)::
 
     config.json  model.safetensors  stats.json     the policy (weights, config, normalization stats)
+    adapter.safetensors  adapter_config.json       LoRA runs: only the trained tensors + the base reference,
+                                                   instead of model.safetensors (``contextvla.adapters``)
     ema.safetensors                                EMA weights (when the EMA is enabled)
     training_state.pt                              optimizer + scheduler state, step, data position
     optimizer.rank<r>.pt                           per-rank optimizer shards instead (FSDP)
@@ -151,20 +153,22 @@ def tied_duplicates(module: torch.nn.Module) -> set[str]:
 
 
 def save_policy_dir(policy: Any, directory: Path, model_state: dict[str, torch.Tensor] | None = None,
-                    drop_names: set[str] | frozenset[str] = frozenset()) -> None:
+                    drop_names: set[str] | frozenset[str] = frozenset(), adapter: dict[str, Any] | None = None) -> None:
     """The policy files (config.json, model.safetensors, stats.json, head assets) from ``policy`` or a
-    gathered full ``model_state`` (FSDP; ``drop_names``: tied duplicates to leave out)."""
+    gathered full ``model_state`` (FSDP; ``drop_names``: tied duplicates to leave out). ``adapter``
+    (LoRA runs): an adapter checkpoint instead, the trained tensors and this reference to the base
+    (``contextvla.adapters``)."""
+    if adapter is not None:
+        from ..adapters import save_adapter_dir
+
+        save_adapter_dir(policy, directory, adapter, model_state)
+        return
     if model_state is None:
         policy.save_pretrained(directory)
         return
-    directory.mkdir(parents=True, exist_ok=True)
-    policy.config.to_json(directory / "config.json")
+    policy.save_metadata(directory)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model_state.items() if k not in drop_names}
     save_file(tensors, str(directory / "model.safetensors"), metadata={"format": "pt"})
-    if hasattr(policy.head, "save_assets"):
-        policy.head.save_assets(directory)
-    if policy.normalizer.stats:
-        (directory / "stats.json").write_text(json.dumps(policy.normalizer.stats, indent=2) + "\n")
 
 
 def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main: bool,
@@ -172,7 +176,7 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
                     train_config: Any, optimizer_shard: dict[str, Any] | None = None,
                     ema_state: dict[str, torch.Tensor] | None = None,
                     model_state: dict[str, torch.Tensor] | None = None, drop_names: frozenset[str] = frozenset(),
-                    keep_last: int = 0) -> Path:
+                    keep_last: int = 0, adapter: dict[str, Any] | None = None) -> Path:
     """Write checkpoint ``step`` (every rank calls this; rank 0 writes the shared files)."""
     root = Path(run_dir) / CHECKPOINTS_DIR
     name = step_dir_name(step)
@@ -186,7 +190,7 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
     if optimizer_shard is not None:
         torch.save(optimizer_shard, tmp / f"optimizer.rank{rank}.pt")
     if is_main:
-        save_policy_dir(policy, tmp, model_state, drop_names)
+        save_policy_dir(policy, tmp, model_state, drop_names, adapter)
         if ema_state is not None:
             save_file({k: v.detach().cpu().contiguous() for k, v in ema_state.items()}, str(tmp / EMA_NAME),
                       metadata={"format": "pt"})
@@ -233,6 +237,9 @@ def load_optimizer_shard(ckpt: Path, rank: int) -> dict[str, Any]:
 
 
 def load_weights(policy: torch.nn.Module, ckpt: Path) -> None:
+    if not (ckpt / "model.safetensors").is_file() and (ckpt / "adapter_config.json").is_file():
+        raise FileNotFoundError(f"{ckpt} is a LoRA adapter checkpoint (no model.safetensors): merge it first with "
+                                f"`contextvla export --merge {ckpt} --out DIR` and start from DIR")
     load_model(policy, str(ckpt / "model.safetensors"), strict=True)
 
 

@@ -99,6 +99,35 @@ class FreezeConfig:
     patterns: list[str] = field(default_factory=list)  # extra regexes (re.search) over parameter names
 
 
+BLOCK_LINEARS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+FROZEN_DTYPES = ("auto", "float32", "bfloat16")
+
+
+@dataclass
+class LoRAPartConfig:
+    enabled: bool = True
+    rank: int = 16
+    alpha: float = 16.0  # LoRA scale = alpha / rank
+    dropout: float = 0.0
+    target_modules: list[str] = field(default_factory=lambda: list(BLOCK_LINEARS))  # decoder-block projections
+
+
+@dataclass
+class LoRAConfig:
+    """LoRA through peft (``contextvla.adapters``). Defaults = openpi's ``gemma_2b_lora`` (VLM) and
+    ``gemma_300m_lora`` (action expert): attention + MLP projections, rank 16 / 32, alpha = rank.
+    The adapted parts' own weights are frozen; checkpoints hold only the trained tensors."""
+
+    enabled: bool = False
+    backbone: LoRAPartConfig = field(default_factory=lambda: LoRAPartConfig(rank=16, alpha=16.0))
+    expert: LoRAPartConfig = field(default_factory=lambda: LoRAPartConfig(rank=32, alpha=32.0))
+
+    def parts(self) -> dict[str, dict[str, Any]]:
+        """The enabled parts as plain dicts (what ``contextvla.adapters`` and adapter_config.json take)."""
+        return {name: dataclasses.asdict(part) for name, part in (("backbone", self.backbone), ("expert", self.expert))
+                if part.enabled}
+
+
 @dataclass
 class EMAConfig:
     enabled: bool = False
@@ -162,6 +191,11 @@ class TrainConfig:
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
     freeze: FreezeConfig = field(default_factory=FreezeConfig)
+    train_expert_only: bool = False  # LeRobot's name: freeze the whole VLM (= freeze.backbone), train the head
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
+    # Storage dtype of frozen weights: auto = bfloat16 under bf16 precision (float32 kept for patch /
+    # position embeddings and norms, openpi's rule), else float32. Trainable weights stay float32.
+    frozen_dtype: str = "auto"
     ema: EMAConfig = field(default_factory=EMAConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
@@ -206,6 +240,24 @@ class TrainConfig:
         if self.distributed.strategy == "fsdp" and self.ema.enabled:
             bad("ema.enabled with distributed.strategy='fsdp' is not supported (the EMA would need the full weights "
                 "on every rank); use ddp or disable the EMA")
+        if self.frozen_dtype not in FROZEN_DTYPES:
+            bad(f"frozen_dtype={self.frozen_dtype!r} is not one of {FROZEN_DTYPES}")
+        if self.frozen_dtype == "bfloat16" and self.precision == "fp32":
+            bad("frozen_dtype=bfloat16 needs bf16 autocast (precision=bf16 or auto on a GPU), not precision=fp32")
+        if self.lora.enabled:
+            parts = self.lora.parts()
+            if not parts:
+                bad("lora.enabled but both lora.backbone.enabled and lora.expert.enabled are false")
+            if "backbone" in parts and (self.train_expert_only or self.freeze.backbone or self.freeze.language_model):
+                bad("lora.backbone adapts the VLM that train_expert_only / freeze.backbone / freeze.language_model "
+                    "freezes; set lora.backbone.enabled=false or drop the freeze")
+            for name, part in parts.items():
+                unknown = [t for t in part["target_modules"] if t not in BLOCK_LINEARS]
+                if unknown or not part["target_modules"]:
+                    bad(f"lora.{name}.target_modules={part['target_modules']}: each must be one of {BLOCK_LINEARS}")
+                if part["rank"] < 1 or part["alpha"] <= 0 or not 0.0 <= part["dropout"] < 1.0:
+                    bad(f"lora.{name}: rank={part['rank']} must be >= 1, alpha={part['alpha']} > 0, "
+                        f"dropout={part['dropout']} in [0, 1)")
         if self.dataset.num_workers < 0:
             bad(f"dataset.num_workers={self.dataset.num_workers} must be >= 0")
         if len(tuple(self.optimizer.betas)) != 2:

@@ -50,6 +50,8 @@ from .setup import (
     build_dataset,
     count_parameters,
     fsdp_units_present,
+    prepare_for_training,
+    resolve_frozen_dtype,
     lacking_stats,
     make_accelerator,
     make_optimizer,
@@ -60,6 +62,7 @@ from .setup import (
 )
 
 FINAL_DIR = "final"
+BASE_DIR = "base"  # LoRA runs without an external base: the frozen weights the adapters refer to
 
 
 @dataclass
@@ -142,7 +145,7 @@ class Trainer:
                              "overwrite=true to start it over, or choose another output_dir")
         if self.is_main:
             if resume_from is None and cfg.overwrite:
-                for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, "tensorboard", "rank_logs"):
+                for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, BASE_DIR, "tensorboard", "rank_logs"):
                     shutil.rmtree(self.run_dir / sub, ignore_errors=True)
             self.run_dir.mkdir(parents=True, exist_ok=True)
             ckpt_io.clean_stale(self.run_dir)
@@ -158,7 +161,8 @@ class Trainer:
 
             self.policy_config = ContextVLAConfig.from_json(resume_from / "config.json")  # what the run trained
         elif cfg.init_from and pretrained_spec(cfg.init_from) is not None:
-            pretrained = load_pretrained_spec(cfg.init_from, cfg)
+            low = resolve_frozen_dtype(cfg.frozen_dtype, self.precision) == "bfloat16"
+            pretrained = load_pretrained_spec(cfg.init_from, cfg, dtype=None if low else "float32")  # cast below
             taken = pretrained_features(pretrained.config, meta, cfg) if meta is not None else {}
             self.policy_config = pretrained.config.replace(**taken) if taken else pretrained.config
         else:
@@ -194,11 +198,15 @@ class Trainer:
             raise TrainError(str(e)) from e
 
         # --- the policy ------------------------------------------------------------------------
+        from .. import adapters
         from ..policy import ContextVLAPolicy
 
         torch.manual_seed(mix_seed(cfg.seed, 0x1417))  # same initialization on every rank
+        lora_resume = resume_from is not None and adapters.is_adapter_dir(resume_from)
         try:
-            if pretrained is not None:
+            if lora_resume:  # the base rebuilt from its reference and checked, the trained tensors loaded
+                policy = self._load_lora_checkpoint(resume_from)
+            elif pretrained is not None:
                 policy = pretrained
                 policy.config = self.policy_config  # the same config plus the dataset's conventions (metadata)
                 if stats:
@@ -206,24 +214,24 @@ class Trainer:
             else:
                 policy = ContextVLAPolicy(self.policy_config, stats,
                                           load_backbone_weights=not (cfg.init_from or resume_from))
-        except ValueError as e:
+        except (ValueError, OSError) as e:
             raise TrainError(f"cannot build the policy: {e}") from e
         if cfg.init_from and resume_from is None and pretrained is None:
             try:
                 ckpt_io.load_weights(policy, Path(cfg.init_from))
             except (OSError, RuntimeError) as e:
                 raise TrainError(f"init_from={cfg.init_from!r}: cannot load its weights into this policy: {e}") from e
-        if resume_from is not None:
+        if resume_from is not None and not lora_resume:
+            if cfg.lora.enabled:
+                raise TrainError(f"lora.enabled, but {resume_from} is a full checkpoint (no adapter_config.json): "
+                                 "it was trained without LoRA")
             ckpt_io.load_weights(policy, resume_from)
-        policy.gradient_checkpointing = bool(cfg.gradient_checkpointing)  # the head's suffix layers
-        vlm = getattr(policy.backbone, "vlm", None)
-        if cfg.gradient_checkpointing and vlm is not None:
-            # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
-            if hasattr(vlm, "activation_checkpointing_enable"):  # transformers >= 5.x
-                vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
-            elif hasattr(vlm, "gradient_checkpointing_enable"):
-                vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
-        self.frozen = apply_freeze(policy, cfg)
+        prepared = prepare_for_training(policy, cfg, self.precision)
+        self.frozen, self.lora_params = prepared["frozen"], prepared["lora"]
+        self.adapter_meta = None
+        if cfg.lora.enabled:
+            self.adapter_meta = (adapters.read_meta(resume_from) if lora_resume
+                                 else self._new_adapter_meta(policy, prepared["frozen_dtype"]))
         self.param_counts = count_parameters(policy)
         self.tied = frozenset(ckpt_io.tied_duplicates(policy))
         self.ema = EMA(policy, cfg.ema.decay, cfg.ema.warmup) if cfg.ema.enabled else None
@@ -241,6 +249,48 @@ class Trainer:
         self.resumed_from = resume_from
         self._ready = True
         return self
+
+    # ------------------------------------------------------------------------------------------
+    # LoRA: adapter checkpoints refer to a base; a run without an external one keeps its own
+    # ------------------------------------------------------------------------------------------
+    def _load_lora_checkpoint(self, ckpt: Path):
+        from .. import adapters
+
+        if not self.cfg.lora.enabled:
+            raise TrainError(f"{ckpt} is a LoRA adapter checkpoint but lora.enabled is false in this config")
+        saved = adapters.read_meta(ckpt)["lora"]
+        if saved != self.cfg.lora.parts():
+            raise TrainError(f"lora settings {self.cfg.lora.parts()} differ from those {ckpt} was trained with {saved}")
+        from ..policy import ContextVLAPolicy
+
+        policy = ContextVLAPolicy.from_pretrained(ckpt)
+        policy.config = self.policy_config
+        return policy
+
+    def _new_adapter_meta(self, policy, frozen_dtype: str) -> dict[str, Any]:
+        """The base reference of a fresh LoRA run: the released pi0 checkpoint or contextvla
+        directory it starts from, else ``<run>/base`` (written now: random or PaliGemma-only starts
+        cannot be rebuilt from a name); with the digest of the frozen weights."""
+        from .. import adapters
+
+        cfg = self.cfg
+        spec = pretrained_spec(cfg.init_from) if cfg.init_from else None
+        if spec is not None and spec[0] == "pi0":
+            base = {"kind": "pi0", "source": spec[1]}
+        elif cfg.init_from and spec is None:
+            base = {"kind": "dir", "source": str(Path(cfg.init_from).resolve())}
+        else:
+            base = {"kind": "dir", "source": str((self.run_dir / BASE_DIR).resolve())}
+            if self.is_main:
+                tmp = self.run_dir / f".tmp-{BASE_DIR}"
+                shutil.rmtree(tmp, ignore_errors=True)
+                adapters.save_base_dir(policy, tmp)
+                shutil.rmtree(self.run_dir / BASE_DIR, ignore_errors=True)
+                os.rename(tmp, self.run_dir / BASE_DIR)
+            self.accelerator.wait_for_everyone()
+        trained = {n for n, p in policy.named_parameters() if p.requires_grad}
+        base["digest"] = adapters.base_digest(policy, trained)
+        return adapters.adapter_meta(cfg.lora.parts(), base, frozen_dtype)
 
     def _restore(self, ckpt: Path) -> None:
         cfg = self.cfg
@@ -434,7 +484,7 @@ class Trainer:
             barrier=acc.wait_for_everyone, training_state=training_state, trainer_state=trainer_state,
             train_config=self.cfg, optimizer_shard=self.optimizer.state_dict() if self.fsdp else None,
             ema_state=self.ema.state_dict() if self.ema is not None else None, model_state=model_state,
-            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last)
+            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last, adapter=self.adapter_meta)
         self.last_checkpoint = path
         return path
 
@@ -447,7 +497,7 @@ class Trainer:
             model_state = acc.get_state_dict(self.model) if self.fsdp else None
             if self.is_main:
                 shutil.rmtree(tmp, ignore_errors=True)
-                ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied)
+                ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied, self.adapter_meta)
                 self.cfg.save(tmp / ckpt_io.CONFIG_NAME)
                 if final.exists():
                     shutil.rmtree(final)
@@ -482,6 +532,8 @@ class Trainer:
     def _summary(self) -> str:
         c, p = self.cfg, self.param_counts
         frozen = ", ".join(f"{k}={v:,}" for k, v in self.frozen.items()) or "none"
+        if self.lora_params:
+            frozen += "; LoRA " + ", ".join(f"{k}={v:,}" for k, v in self.lora_params.items())
         where = f"resuming from {self.resumed_from} at step {self.start_step}" if self.resumed_from else "from step 0"
         return (f"contextvla train: {self.run_dir} | policy {self.policy_config.preset} "
                 f"({p['trainable']:,} trainable / {p['total']:,} params; frozen: {frozen}) | "

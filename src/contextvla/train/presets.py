@@ -26,6 +26,14 @@ A preset's ``policy`` entries are merged into the run's ``policy`` overrides, wh
 the user; so no preset sets ``cameras``, ``state_dim``, ``action_dim`` or ``max_*_dim``: those come from
 the dataset (:mod:`contextvla.data.features`) unless the user sets them.
 
+Fine-tuning pi0 on one 24 GB GPU: ``pi0-lora`` adds LoRA adapters (openpi's ``gemma_2b_lora`` /
+``gemma_300m_lora``: rank 16 / 32 on every attention and MLP projection of the VLM / the expert,
+whose own weights freeze; the SigLIP tower and the state / action projections train, as in
+openpi) with gradient checkpointing; ``pi0-expert-only`` freezes the whole VLM and trains the
+action expert and projections (LeRobot's ``train_expert_only``). Under bf16 precision the frozen
+weights are stored in bf16 (``frozen_dtype=auto``). Both keep the pi0 optimizer and schedule.
+Memory of each, measured and modelled: README, "Fine-tuning memory".
+
 ``tiny`` and ``cpu-small`` are for tests and CPU demos: the ``tiny`` / ``small`` policy presets,
 fp32, and a schedule short enough to finish in seconds / minutes.
 """
@@ -58,6 +66,19 @@ def _pi0_fast() -> dict[str, Any]:
     d["steps"] = 30000
     d["policy"] = dict(action_head="fast",
                        normalization={"observation.state": "quantile", "action": "quantile"})
+    return d
+
+
+def _pi0_lora() -> dict[str, Any]:
+    d = _pi0()
+    d["lora"] = dict(enabled=True)  # the LoRAConfig defaults are openpi's
+    d["gradient_checkpointing"] = True
+    return d
+
+
+def _pi0_expert_only() -> dict[str, Any]:
+    d = _pi0()
+    d["train_expert_only"] = True
     return d
 
 
@@ -135,6 +156,8 @@ def _tiny() -> dict[str, Any]:
 TRAIN_PRESETS = {
     "pi0": _pi0,
     "pi0-real": _real(_pi0),
+    "pi0-lora": _pi0_lora,
+    "pi0-expert-only": _pi0_expert_only,
     "pi0-fast": _pi0_fast,
     "groot": _groot,
     "groot-real": _real(_groot),

@@ -186,8 +186,9 @@ def pretrained_spec(init_from: str) -> tuple[str, str] | None:
     return None
 
 
-def load_pretrained_spec(init_from: str, cfg: TrainConfig):
-    """A policy with released weights (fp32 for training; bf16 autocast comes from ``precision``):
+def load_pretrained_spec(init_from: str, cfg: TrainConfig, dtype: str | None = "float32"):
+    """A policy with released weights (fp32 for training, or ``dtype=None``: as stored, when
+    :func:`prepare_for_training` casts them next; bf16 autocast comes from ``precision``):
     ``pi0:<dir or repo id>`` (LeRobot / openpi pi0) or ``paligemma:<dir or repo id>`` (backbone only).
     The train config's ``policy`` overrides apply (mode, num_frames, cameras, dims, ...)."""
     from ..pretrained import load_paligemma, load_pi0
@@ -195,7 +196,7 @@ def load_pretrained_spec(init_from: str, cfg: TrainConfig):
     kind, source = pretrained_spec(init_from)  # type: ignore[misc]
     loader = load_pi0 if kind == "pi0" else load_paligemma
     try:
-        return loader(source, dtype="float32", preset=cfg.policy_preset, **copy.deepcopy(cfg.policy))
+        return loader(source, dtype=dtype, preset=cfg.policy_preset, **copy.deepcopy(cfg.policy))
     except (OSError, ValueError) as e:
         raise TrainError(f"init_from={init_from!r}: {e}") from e
 
@@ -229,7 +230,8 @@ FREEZE_GROUPS = {  # parameter names of the PaliGemma and Qwen2.5-VL backbones
 
 def apply_freeze(policy: nn.Module, cfg: TrainConfig) -> dict[str, int]:
     """Set requires_grad=False on the configured groups; returns parameters frozen per group."""
-    patterns = {g: p for g, p in FREEZE_GROUPS.items() if getattr(cfg.freeze, g)}
+    patterns = {g: p for g, p in FREEZE_GROUPS.items()
+                if getattr(cfg.freeze, g) or (g == "backbone" and cfg.train_expert_only)}
     patterns.update({f"pattern:{p}": p for p in cfg.freeze.patterns})
     counts = {}
     for group, pattern in patterns.items():
@@ -243,6 +245,47 @@ def apply_freeze(policy: nn.Module, cfg: TrainConfig) -> dict[str, int]:
             warnings.warn(f"freeze {group}: no parameter matched {pattern!r}")
         counts[group] = n
     return counts
+
+
+def resolve_frozen_dtype(frozen_dtype: str, precision: str) -> str:
+    """"bfloat16" or "float32": ``auto`` follows the precision (bf16 autocast -> bf16 frozen weights)."""
+    if frozen_dtype == "auto":
+        return "bfloat16" if precision == "bf16" else "float32"
+    if frozen_dtype == "bfloat16" and precision != "bf16":
+        raise TrainError(f"frozen_dtype=bfloat16 needs bf16 autocast, but the run's precision is {precision} "
+                         "(precision=auto is fp32 on a CPU); set precision=bf16 or frozen_dtype=float32")
+    return frozen_dtype
+
+
+def set_gradient_checkpointing(policy: nn.Module, enabled: bool) -> None:
+    """Recompute the backbone, expert and vision blocks in the backward pass."""
+    policy.gradient_checkpointing = bool(enabled)  # context.py's blocks and the head's suffix layers
+    vlm = getattr(policy.backbone, "vlm", None)
+    if enabled and vlm is not None:
+        # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
+        if hasattr(vlm, "activation_checkpointing_enable"):  # transformers >= 5.x
+            vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+        elif hasattr(vlm, "gradient_checkpointing_enable"):
+            vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+
+
+def prepare_for_training(policy: nn.Module, cfg: TrainConfig, precision: str) -> dict[str, Any]:
+    """What the trainer (and ``bench train``) does to a built policy, in order: gradient
+    checkpointing, LoRA adapters (unless the policy already carries them: a resumed run), the
+    freeze groups, then the storage dtypes (trainable float32, frozen ``frozen_dtype``)."""
+    from ..adapters import AdapterError, add_lora, cast_for_training, has_lora
+
+    set_gradient_checkpointing(policy, cfg.gradient_checkpointing)
+    lora: dict[str, int] = {}
+    if cfg.lora.enabled and not has_lora(policy):
+        try:
+            lora = add_lora(policy, cfg.lora.parts())
+        except AdapterError as e:
+            raise TrainError(str(e)) from e
+    frozen = apply_freeze(policy, cfg)
+    frozen_dtype = resolve_frozen_dtype(cfg.frozen_dtype, precision)
+    bytes_by_dtype = cast_for_training(policy, frozen_dtype)
+    return {"lora": lora, "frozen": frozen, "frozen_dtype": frozen_dtype, "weight_bytes": bytes_by_dtype}
 
 
 def fsdp_units_present(policy: nn.Module, names: list[str]) -> list[str]:
