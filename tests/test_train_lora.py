@@ -179,6 +179,9 @@ def test_export_merge_writes_a_plain_checkpoint_that_loads_without_peft(dataset,
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert float(proc.stdout.strip().splitlines()[-1]) < 1e-5
+    # a plain checkpoint exports too (policy files only), here cast to bf16
+    assert main(["export", str(tmp_path / "merged"), "--out", str(tmp_path / "bf16"), "--dtype", "bfloat16"]) == 0
+    assert {p.dtype for p in ContextVLAPolicy.from_pretrained(tmp_path / "bf16").parameters()} == {torch.bfloat16}
 
 
 def test_bf16_lora_stores_frozen_weights_in_bf16(dataset, tmp_path):
@@ -257,3 +260,22 @@ def test_lora_on_a_head_without_expert_is_a_clear_error(dataset, tmp_path):
                                                 "policy.dit_freeze_backbone=false"])
     with pytest.raises(TrainError, match="no action expert"):
         Trainer(cfg).setup()
+
+
+def test_lora_from_a_pi0_checkpoint_refers_to_it(dataset, tmp_path):
+    """init_from="pi0:<dir>": the adapter checkpoint names the pi0 checkpoint as its base (nothing copied)."""
+    from test_pretrained import write_pi0
+
+    write_pi0(tmp_path / "pi0", seed=3)
+    cfg = load_config(preset="tiny", overrides=[
+        f"dataset.path={dataset}", f"output_dir={tmp_path / 'run'}", "batch_size=2", "steps=2",
+        f"init_from=pi0:{tmp_path / 'pi0'}", "policy.mode=contextvla", "lora.enabled=true",
+        "logging.progress_bar=false", "logging.tensorboard=false"])
+    trainer = Trainer(cfg)
+    result = trainer.train()
+    meta = json.loads((tmp_path / "run" / "final" / "adapter_config.json").read_text())
+    assert meta["base"]["kind"] == "pi0" and meta["base"]["source"] == str(tmp_path / "pi0")
+    assert not (tmp_path / "run" / "base").exists()
+    loaded = ContextVLAPolicy.from_pretrained(result.final_dir)
+    assert loaded.config.to_dict() == trainer.policy.config.to_dict()
+    assert weights_digest(loaded) == weights_digest(trainer.policy)
