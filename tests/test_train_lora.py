@@ -184,19 +184,28 @@ def test_export_merge_writes_a_plain_checkpoint_that_loads_without_peft(dataset,
     assert {p.dtype for p in ContextVLAPolicy.from_pretrained(tmp_path / "bf16").parameters()} == {torch.bfloat16}
 
 
-def test_bf16_lora_stores_frozen_weights_in_bf16(dataset, tmp_path):
+def test_bf16_training_stores_frozen_weights_in_bf16_and_checkpoints_run_without_autocast(dataset, tmp_path):
     cfg = config(dataset, tmp_path / "r", "steps=2", "precision=bf16", "ema.enabled=false", "checkpoint.every=0")
     trainer = Trainer(cfg)
     trainer.train()
     params = dict(trainer.policy.named_parameters())
-    assert params["backbone.vlm.model.language_model.layers.0.mlp.up_proj.base_layer.weight"].dtype == torch.bfloat16
-    assert params["backbone.vlm.model.language_model.layers.0.input_layernorm.weight"].dtype == torch.float32
-    assert params["backbone.vlm.model.language_model.layers.0.self_attn.q_proj.lora_A.backbone.weight"].dtype == \
-        torch.float32
+    lm = "backbone.vlm.model.language_model.layers.0."
+    assert params[lm + "mlp.up_proj.base_layer.weight"].dtype == torch.bfloat16
+    assert params[lm + "input_layernorm.weight"].dtype == torch.float32  # 1-D tensors stay fp32
+    assert params[lm + "self_attn.q_proj.lora_A.backbone.weight"].dtype == torch.float32
     assert all(p.dtype == torch.float32 for p in params.values() if p.requires_grad)
-    loaded = ContextVLAPolicy.from_pretrained(tmp_path / "r" / "final")
-    assert weights_digest(loaded) == weights_digest(trainer.policy)
-    # expert-only with bf16: the frozen VLM is bf16 too, and a full checkpoint loads back with its dtypes
+    # loaded for inference, a stack mixing bf16 and fp32 matrices is upcast (losslessly) so it runs without autocast
+    loaded = ContextVLAPolicy.from_pretrained(tmp_path / "r" / "final").eval()
+    for n, p in loaded.named_parameters():
+        torch.testing.assert_close(p, params[n].float(), rtol=0, atol=0, check_dtype=False)
+    batch = {k: v for k, v in random_batch(loaded.config, 2).items() if k != "action"}
+    assert torch.isfinite(loaded.predict_action_chunk(batch)).all()
+    # the trainer resumes from the same checkpoint with the training dtypes
+    again = Trainer(config(dataset, tmp_path / "r", "steps=3", "precision=bf16", "ema.enabled=false",
+                           "checkpoint.every=0"), resume=True).setup()
+    assert weights_digest(again.policy) == weights_digest(trainer.policy)
+
+    # expert-only with bf16: the frozen VLM is stored in bf16, the checkpoint loads back as it is and runs
     eo = load_config(preset="tiny", overrides=[f"dataset.path={dataset}", f"output_dir={tmp_path / 'eo'}",
                                                "steps=1", "batch_size=2", "precision=bf16", "train_expert_only=true",
                                                "logging.progress_bar=false"])
@@ -205,7 +214,9 @@ def test_bf16_lora_stores_frozen_weights_in_bf16(dataset, tmp_path):
     assert all(p.dtype == torch.float32 for n, p in t.policy.named_parameters() if n.startswith("head."))
     assert t.policy.backbone.layers[0].mlp.up_proj.weight.dtype == torch.bfloat16
     assert not any(p.requires_grad for n, p in t.policy.named_parameters() if n.startswith("backbone."))
-    assert weights_digest(ContextVLAPolicy.from_pretrained(tmp_path / "eo" / "final")) == weights_digest(t.policy)
+    eo_loaded = ContextVLAPolicy.from_pretrained(tmp_path / "eo" / "final").eval()
+    assert weights_digest(eo_loaded) == weights_digest(t.policy)
+    assert torch.isfinite(eo_loaded.predict_action_chunk(batch)).all()
 
 
 def test_streaming_and_server_work_on_a_lora_policy(tiny_config):

@@ -130,6 +130,12 @@ def add_lora(policy: nn.Module, parts: dict[str, dict[str, Any]]) -> dict[str, i
             raise AdapterError(f"lora.{part}: no decoder-block projection {list(spec['target_modules'])} found: {e}") from e
         if hasattr(module, "peft_config"):  # peft's bookkeeping; the adapters are described by our own config
             del module.peft_config
+        for layer in module.modules():
+            if hasattr(layer, "lora_A"):
+                # peft casts each adapted Linear's input to the adapter's dtype (fp32), and autocast casts that
+                # copy back to bf16 and saves it for backward: one copy per projection. Under autocast the cast
+                # is not needed, and a loaded mixed-dtype policy runs each stack in one dtype (pretrained.py).
+                layer.cast_input_dtype_enabled = False
         n = 0
         for name, p in module.named_parameters():
             lora_param = is_lora_name(name)
@@ -173,25 +179,27 @@ def merge_lora(policy: nn.Module) -> nn.Module:
 # ----------------------------------------------------------------------------------------------
 # frozen weights in a low-precision dtype
 # ----------------------------------------------------------------------------------------------
-def cast_for_training(policy: nn.Module, frozen_dtype: str, fp32_rule: str = "openpi") -> dict[str, int]:
-    """Trainable parameters to float32 (the optimizer's master weights); frozen matrices to
-    ``frozen_dtype``, except those ``FP32_RULES[fp32_rule]`` keeps in float32 (patch and position
-    embeddings). 1-D tensors (norm scales, biases) stay float32: they cost nothing, and CPU
-    autocast does not cast a LayerNorm's weight to its input's dtype. Returns bytes per dtype."""
-    from .pretrained_keys import FP32_RULES
-
+def cast_for_training(policy: nn.Module, frozen_dtype: str) -> dict[str, int]:
+    """Trainable parameters to float32 (the optimizer's master weights); frozen ones to
+    ``frozen_dtype``, except the parameters of normalization layers (LayerNorm / RMSNorm), which
+    stay float32: they cost nothing, take a bf16 input with fp32 parameters, and CPU autocast
+    does not cast a LayerNorm's parameters to its input's dtype. Returns parameter bytes per dtype."""
     if frozen_dtype not in FROZEN_DTYPES:
         raise AdapterError(f"frozen_dtype={frozen_dtype!r} is not one of {sorted(FROZEN_DTYPES)}")
-    if fp32_rule not in FP32_RULES:
-        raise AdapterError(f"fp32_rule={fp32_rule!r} is not one of {sorted(FP32_RULES)}")
-    keep = FP32_RULES[fp32_rule]
     low = FROZEN_DTYPES[frozen_dtype]
     out: dict[str, int] = {}
-    for name, p in policy.named_parameters():
-        target = torch.float32 if p.requires_grad or p.ndim < 2 or keep(base_name(name)) else low
-        if p.dtype != target:
-            p.data = p.data.to(target)
-        out[str(target).replace("torch.", "")] = out.get(str(target).replace("torch.", ""), 0) + p.numel() * p.element_size()
+    seen: set[int] = set()
+    for module in policy.modules():
+        norm = "norm" in type(module).__name__.lower()
+        for p in module.parameters(recurse=False):
+            if id(p) in seen:  # tied weights
+                continue
+            seen.add(id(p))
+            target = torch.float32 if p.requires_grad or norm else low
+            if p.dtype != target:
+                p.data = p.data.to(target)
+            key = str(target).replace("torch.", "")
+            out[key] = out.get(key, 0) + p.numel() * p.element_size()
     return out
 
 
@@ -272,11 +280,9 @@ def build_base(meta: dict[str, Any], config: Any, stats: dict | None, directory:
 # ----------------------------------------------------------------------------------------------
 # adapter checkpoints
 # ----------------------------------------------------------------------------------------------
-def adapter_meta(parts: dict[str, dict[str, Any]], base: dict[str, Any], frozen_dtype: str,
-                 fp32_rule: str = "openpi") -> dict[str, Any]:
+def adapter_meta(parts: dict[str, dict[str, Any]], base: dict[str, Any], frozen_dtype: str) -> dict[str, Any]:
     """The ``adapter_config.json`` content (``base``: kind, source and digest; see the module doc)."""
-    return {"format": FORMAT, "version": VERSION, "lora": parts, "frozen_dtype": frozen_dtype, "fp32_rule": fp32_rule,
-            "base": dict(base)}
+    return {"format": FORMAT, "version": VERSION, "lora": parts, "frozen_dtype": frozen_dtype, "base": dict(base)}
 
 
 def save_adapter_dir(policy: nn.Module, directory: str | Path, meta: dict[str, Any],
@@ -321,7 +327,7 @@ def apply_adapters(policy: nn.Module, meta: dict[str, Any], trained: set[str], w
         raise AdapterError(f"{where}: {len(unknown)} trained tensor(s) have no place in the policy, e.g. {unknown[:3]}")
     for n, p in policy.named_parameters():
         p.requires_grad_(n in trained)
-    cast_for_training(policy, meta["frozen_dtype"], meta.get("fp32_rule", "openpi"))
+    cast_for_training(policy, meta["frozen_dtype"])
     want = meta["base"].get("digest")
     if want is not None:
         got = base_digest(policy, trained)
@@ -330,10 +336,12 @@ def apply_adapters(policy: nn.Module, meta: dict[str, Any], trained: set[str], w
                                f"(sha256 {got[:16]}... vs recorded {want[:16]}...; base {meta['base']['source']!r})")
 
 
-def load_adapter_dir(directory: str | Path, map_location: str | torch.device = "cpu",
+def load_adapter_dir(directory: str | Path, map_location: str | torch.device = "cpu", *, for_training: bool = False,
                      **overrides: Any) -> nn.Module:
     """The policy of an adapter checkpoint: its base rebuilt and checked, the adapters added, the
-    trained tensors loaded (every one of them must find its parameter)."""
+    trained tensors loaded (every one of them must find its parameter). The dtypes are the
+    training's (bf16 frozen, fp32 trained) with ``for_training``; otherwise a stack that mixes
+    them runs in float32 (``pretrained.uniform_stack_dtypes``), so the policy runs without autocast."""
     from safetensors.torch import load_file
 
     from .config import ContextVLAConfig
@@ -353,6 +361,10 @@ def load_adapter_dir(directory: str | Path, map_location: str | torch.device = "
     with torch.no_grad():
         for n, t in tensors.items():
             params[n].copy_(t)
+    if not for_training:
+        from .pretrained import uniform_stack_dtypes
+
+        uniform_stack_dtypes(policy)
     return policy.to(map_location)
 
 
@@ -368,7 +380,7 @@ def export_merged(directory: str | Path, out: str | Path, dtype: str | None = No
         raise AdapterError(f"{src} is not an adapter checkpoint (no {ADAPTER_CONFIG})")
     if dst.resolve() == src.resolve():
         raise AdapterError("--out must differ from the adapter checkpoint directory")
-    policy = load_adapter_dir(src)
+    policy = load_adapter_dir(src, for_training=True)
     merge_lora(policy)
     if dtype is not None:
         if dtype not in FROZEN_DTYPES:

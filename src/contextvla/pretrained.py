@@ -181,6 +181,30 @@ def cast_like_file(module: nn.Module, weights: str | Path) -> None:
             param.data = param.data.to(stored[name])
 
 
+STACKS = (("vision", ("backbone.vlm.model.vision_tower.", "backbone.vlm.model.multi_modal_projector.",
+                      "backbone.vlm.model.visual.")), ("backbone", ("backbone.",)), ("head", ("head.",)))
+
+
+def uniform_stack_dtypes(module: nn.Module) -> list[str]:
+    """Upcast to float32 every stack (vision tower + projector, VLM decoder, head) whose weights
+    mix dtypes, e.g. a bf16 frozen base with fp32 fine-tuned parts: the model code runs each
+    stack in the dtype of its weights (normalization layers may differ), so such a stack would
+    only run under autocast. Lossless; returns the stacks it upcast."""
+    norms = {id(p) for m in module.modules() if "norm" in type(m).__name__.lower() for p in m.parameters(recurse=False)}
+    groups: dict[str, list[nn.Parameter]] = {}
+    for name, p in module.named_parameters():
+        stack = next(s for s, prefixes in STACKS + (("other", ("",)),) if name.startswith(prefixes))
+        groups.setdefault(stack, []).append(p)
+    upcast = []
+    for stack, params in groups.items():
+        if len({p.dtype for p in params if id(p) not in norms}) > 1:
+            for p in params:
+                if p.dtype != torch.float32:
+                    p.data = p.data.to(torch.float32)
+            upcast.append(stack)
+    return upcast
+
+
 # ----------------------------------------------------------------------------------------------
 # checkpoint files
 # ----------------------------------------------------------------------------------------------

@@ -261,9 +261,7 @@ class Trainer:
         saved = adapters.read_meta(ckpt)["lora"]
         if saved != self.cfg.lora.parts():
             raise TrainError(f"lora settings {self.cfg.lora.parts()} differ from those {ckpt} was trained with {saved}")
-        from ..policy import ContextVLAPolicy
-
-        policy = ContextVLAPolicy.from_pretrained(ckpt)
+        policy = adapters.load_adapter_dir(ckpt, for_training=True)
         policy.config = self.policy_config
         return policy
 
