@@ -102,3 +102,32 @@ def test_summarize(xs, median, p90):
     s = latency.summarize(xs)
     assert s["median_ms"] == pytest.approx(median) and s["p90_ms"] == pytest.approx(p90)
     assert s["samples_ms"] == xs
+
+
+def test_train_bench_regimes_checkpointing_and_the_memory_model():
+    """Rows = regimes x modes x checkpointing, prepared as the trainer prepares them; each row carries the
+    memory model's prediction, which matches the bytes autograd saved (uncheckpointed rows)."""
+    pytest.importorskip("peft")
+    res = train_step.run_train("tiny", frames=2, batch=[1, 2], steps=1, warmup=0, compress_layers=[2],
+                               regimes=["lora", "expert-only"], checkpointing=[False, True], isolate=False,
+                               count_saved=True, dtype="bfloat16", rows=["lora/full", "lora/contextvla-n2",
+                                                                         "lora/contextvla-n2+ckpt", "expert-only/full/b2"],
+                               log=None)
+    assert set(res["rows"]) == {"lora/full/b1", "lora/full/b2", "lora/contextvla-n2/b1", "lora/contextvla-n2/b2",
+                                "lora/contextvla-n2+ckpt/b1", "lora/contextvla-n2+ckpt/b2", "expert-only/full/b2"}
+    lora, eo = res["rows"]["lora/full/b2"], res["rows"]["expert-only/full/b2"]
+    assert lora["regime"] == "lora" and not lora["checkpointing"] and lora["batch"] == 2
+    assert lora["trainable"] < lora["params"] and eo["trainable"] < lora["trainable"] + 10 ** 6
+    for name, row in res["rows"].items():
+        assert row["model_peak_mb"] > row["model_weights_mb"] > 0, name
+        if not row["checkpointing"]:
+            assert row["saved_in_forward_mb"] == pytest.approx(row["model_saved_in_forward_mb"], rel=0.05), name
+    assert res["rows"]["lora/contextvla-n2+ckpt/b1"]["saved_in_forward_mb"] < res["rows"]["lora/contextvla-n2/b1"][
+        "saved_in_forward_mb"]
+    assert "lora/contextvla-n2/b1" in res["ratios"] and "lora/contextvla-n2/b1: n2_speedup_vs_full >= 3" in res["targets"]
+    assert "lora" in train_step.format_table(res)
+    skipped = train_step.run_train("tiny", frames=2, batch=1, steps=1, warmup=0, regimes=["lora"], rows=["lora/full"],
+                                   dtype="bfloat16", max_predicted_gb=1e-6, log=None)
+    assert not skipped["rows"] and "predicts" in skipped["skipped"]["lora/full"]
+    with pytest.raises(ValueError, match="regime"):
+        train_step.run_train("tiny", regimes=["qlora"], log=None)

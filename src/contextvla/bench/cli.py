@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         description="Median step time (forward + backward + AdamW) and peak memory (one "
                                     "subprocess per configuration).")
     _common(tr, "outputs/bench/train.json")
-    tr.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
+    tr.add_argument("--batch", default="8", help="batch size, or several comma-separated (default 8)")
     tr.add_argument("--steps", type=int, default=10, help="timed steps per configuration (default 10)")
     tr.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
     tr.add_argument("--head", default="flow", help="action head (default flow)")
@@ -64,6 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                     "timing is interleaved (default 2)")
     tr.add_argument("--in-process", action="store_true",
                     help="measure memory in this process too (faster; peak memory is then approximate)")
+    tr.add_argument("--regimes", default=None,
+                    help="comma-separated fine-tuning regimes crossed with the rows: full-ft, lora, lora-frozen-vision, "
+                         "expert-only (prepared as `contextvla train` prepares them; default: a full fine-tune)")
+    tr.add_argument("--checkpointing", default="off", help="gradient checkpointing: off, on, or off,on (default off)")
+    tr.add_argument("--count-saved", action="store_true",
+                    help="also count the bytes autograd saves in the last step's forward (checks the memory model)")
+    tr.add_argument("--max-predicted-gb", type=float, default=None,
+                    help="skip rows the analytic memory model predicts above this peak (shared machines)")
 
     da = sub.add_parser("data", help="data-loader throughput (samples/s of multi-frame windows)",
                         description="Samples/s of multi-frame, multi-camera windows through a torch DataLoader.")
@@ -134,12 +142,18 @@ def _latency(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from . import train_step
 
+    ckpt = {"off": False, "on": True}
+    bad = [c for c in _csv(args.checkpointing) if c not in ckpt]
+    if bad:
+        raise ValueError(f"--checkpointing {args.checkpointing!r}: use off, on or off,on")
     result = train_step.run_train(
-        args.preset, frames=args.frames, views=args.views, batch=args.batch, steps=args.steps, warmup=args.warmup,
-        threads=args.threads or None, device=args.device, dtype=args.dtype, head=args.head,
+        args.preset, frames=args.frames, views=args.views, batch=[int(b) for b in _csv(args.batch)], steps=args.steps,
+        warmup=args.warmup, threads=args.threads or None, device=args.device, dtype=args.dtype, head=args.head,
         compress_layers=[int(n) for n in _csv(args.compress_layers)],
-        rows=_csv(args.rows) if args.rows else None, timing=args.timing, isolate=not args.in_process,
-        memory_steps=args.memory_steps, seed=args.seed, overrides=parse_overrides(args.overrides))
+        rows=_csv(args.rows) if args.rows else None, regimes=_csv(args.regimes) if args.regimes else None,
+        checkpointing=[ckpt[c] for c in _csv(args.checkpointing)], timing=args.timing, isolate=not args.in_process,
+        memory_steps=args.memory_steps, count_saved=args.count_saved, max_predicted_gb=args.max_predicted_gb,
+        seed=args.seed, overrides=parse_overrides(args.overrides))
     print(train_step.format_table(result))
     out, png = train_step.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))

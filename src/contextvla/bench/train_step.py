@@ -1,7 +1,13 @@
-"""Training step time and peak memory: ``single``, ``full`` and ``contextvla`` at n in {1, 2, 4}.
+"""Training step time and peak memory: ``single``, ``full`` and ``contextvla`` at n in {1, 2, 4},
+optionally crossed with fine-tuning regimes (``full-ft``, ``lora``, ``lora-frozen-vision``,
+``expert-only``) and gradient checkpointing off / on.
 
-One step = forward + backward + AdamW step (+ zero_grad), on a fixed random batch; the median
-over ``steps`` timed steps after ``warmup``. On CPU the configurations' steps are timed in one
+One step = zero_grad + forward + backward + AdamW step, on a fixed random batch, prepared as the
+trainer prepares a run (``train.setup.prepare_for_training``: LoRA, freezing, storage dtypes,
+checkpointing): ``dtype="bfloat16"`` is the trainer's bf16 (autocast, trainable weights fp32,
+frozen weights bf16), ``"float32"`` plain fp32. The median over ``steps`` timed steps after
+``warmup``. Each row also records the analytic model's prediction (``memory_model.estimate``)
+and, with ``count_saved``, the bytes autograd saved in the last step's forward. On CPU the configurations' steps are timed in one
 process, round-robin (``timing="interleaved"``: on a shared machine the ratios stay meaningful);
 on CUDA each configuration is timed alone. Peak memory always comes from a fresh subprocess per
 configuration (``python -m contextvla.bench.train_step --child SPEC``), so that it is its own:
@@ -17,6 +23,7 @@ configuration (``python -m contextvla.bench.train_step --child SPEC``), so that 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import os
@@ -29,15 +36,25 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from .latency import bench_config, bar_chart, build_policy, machine_info, summarize, sync
+from .latency import bench_config, bar_chart, machine_info, summarize, sync
+from .memory_model import REGIMES, SavedTensors, Setup, estimate
 
 MARK = "CONTEXTVLA_TRAIN_RESULT "
 
 
-def train_rows(compress_layers: Sequence[int] = (1, 2, 4)) -> list[dict[str, Any]]:
-    rows = [{"name": "single", "mode": "single"}, {"name": "full", "mode": "full"}]
-    rows += [{"name": f"contextvla-n{n}", "mode": "contextvla", "compress_layer": n} for n in compress_layers]
-    return rows
+def train_rows(compress_layers: Sequence[int] = (1, 2, 4), regimes: Sequence[str] | None = None,
+               checkpointing: Sequence[bool] = (False,)) -> list[dict[str, Any]]:
+    """Row specs. Without ``regimes`` the names are the modes (a full fine-tune); with them,
+    ``<regime>/<mode>[+ckpt]``."""
+    modes = [{"name": "single", "mode": "single"}, {"name": "full", "mode": "full"}]
+    modes += [{"name": f"contextvla-n{n}", "mode": "contextvla", "compress_layer": n} for n in compress_layers]
+    if regimes is None:
+        return [dict(m, regime="full-ft", checkpointing=bool(checkpointing[0])) for m in modes]
+    unknown = [r for r in regimes if r not in REGIMES]
+    if unknown:
+        raise ValueError(f"unknown regime(s) {unknown}; known: {sorted(REGIMES)}")
+    return [dict(m, name=f"{r}/{m['name']}" + ("+ckpt" if ck else ""), regime=r, checkpointing=bool(ck))
+            for r in regimes for m in modes for ck in checkpointing]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -76,6 +93,9 @@ def _peak_rss_mb(reset_ok: bool) -> float:
 # ----------------------------------------------------------------------------------------------
 # one configuration
 # ----------------------------------------------------------------------------------------------
+TASK = "pick up the red cube and place it in the bowl"
+
+
 def _batch(cfg: Any, b: int, seed: int) -> dict[str, Any]:
     g = torch.Generator().manual_seed(seed)
     h, w = cfg.image_size
@@ -83,26 +103,73 @@ def _batch(cfg: Any, b: int, seed: int) -> dict[str, Any]:
     batch: dict[str, Any] = {f"observation.images.{c}": torch.rand(b, t, 3, h, w, generator=g) for c in cfg.cameras}
     batch["observation.state"] = torch.randn(b, cfg.state_dim, generator=g)
     batch["action"] = torch.randn(b, cfg.action_horizon, cfg.action_dim, generator=g)
-    batch["task"] = ["pick up the red cube and place it in the bowl"] * b
+    batch["task"] = [TASK] * b
     return batch
 
 
+def _precision(dtype: str) -> str:
+    if dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"bench train: dtype={dtype!r}; training runs in float32 or bfloat16 (autocast)")
+    return "bf16" if dtype == "bfloat16" else "fp32"
+
+
+def build_training_policy(cfg: Any, device: str, dtype: str, seed: int) -> Any:
+    """Random weights on ``device``, created in bf16 when training in bf16 (so that weights frozen in bf16
+    never exist in fp32: pi0's 2.9B-parameter VLM would need 12 GB for that); floating buffers stay fp32.
+    ``prepare_for_training`` then makes the trainable weights fp32."""
+    from ..policy import ContextVLAPolicy
+
+    torch.manual_seed(seed)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.bfloat16 if dtype == "bfloat16" else torch.float32)
+    try:
+        with torch.device(device):
+            policy = ContextVLAPolicy(cfg, load_backbone_weights=False)
+    finally:
+        torch.set_default_dtype(default)
+    for buf in policy.buffers():
+        if buf.is_floating_point():
+            buf.data = buf.data.float()
+    return policy
+
+
+def train_config(spec: dict[str, Any]) -> Any:
+    """The TrainConfig of a row: its regime's overrides, precision and gradient checkpointing."""
+    import copy
+
+    from ..train.config import TrainConfig, resolve_dict
+
+    return TrainConfig.from_dict(resolve_dict({"precision": _precision(spec.get("dtype", "float32")),
+                                               "gradient_checkpointing": bool(spec.get("checkpointing")),
+                                               **copy.deepcopy(REGIMES[spec.get("regime", "full-ft")])}))
+
+
 def _setup(spec: dict[str, Any]):
+    from ..train.setup import prepare_for_training
+
     if spec.get("threads"):
         torch.set_num_threads(int(spec["threads"]))
     frames = 1 if spec["mode"] == "single" else spec["frames"]
     cfg = bench_config(spec["preset"], mode=spec["mode"], frames=frames, views=spec["views"],
                        head=spec.get("head", "flow"), compress_layer=spec.get("compress_layer"),
                        **spec.get("overrides", {}))
-    policy = build_policy(cfg, spec.get("device", "cpu"), spec.get("dtype", "float32"), spec.get("seed", 0)).train()
+    dtype = spec.get("dtype", "float32")
+    policy = build_training_policy(cfg, spec.get("device", "cpu"), dtype, spec.get("seed", 0)).train()
+    tc = train_config(spec)
+    prepare_for_training(policy, tc, tc.precision)
     batch = _batch(cfg, spec["batch"], spec.get("seed", 0) + 1)
-    return cfg, policy, batch, torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
+    return cfg, policy, batch, opt
 
 
-def _step(policy: Any, batch: dict[str, Any], opt: torch.optim.Optimizer, device: str) -> tuple[float, float]:
+def _step(policy: Any, batch: dict[str, Any], opt: torch.optim.Optimizer, device: str, bf16: bool,
+          counter: SavedTensors | None = None) -> tuple[float, float]:
+    """One step as the trainer runs it: gradients freed after the previous step, autocast forward."""
     t = time.perf_counter()
-    loss, _ = policy(batch)
     opt.zero_grad(set_to_none=True)
+    with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16), \
+            (counter if counter is not None else contextlib.nullcontext()):
+        loss, _ = policy(batch)
     loss.backward()
     opt.step()
     sync(device)
@@ -111,13 +178,39 @@ def _step(policy: Any, batch: dict[str, Any], opt: torch.optim.Optimizer, device
 
 def _describe(spec: dict[str, Any], cfg: Any, policy: Any) -> dict[str, Any]:
     return dict(name=spec.get("name", spec["mode"]), mode=spec["mode"], compress_layer=cfg.compress_layer,
-                num_frames=cfg.num_frames, past_layers=cfg.past_layers,
-                params=sum(p.numel() for p in policy.parameters()), torch_threads=torch.get_num_threads())
+                num_frames=cfg.num_frames, past_layers=cfg.past_layers, regime=spec.get("regime", "full-ft"),
+                checkpointing=bool(spec.get("checkpointing")), batch=spec["batch"],
+                params=sum(p.numel() for p in policy.parameters()),
+                trainable=sum(p.numel() for p in policy.parameters() if p.requires_grad),
+                weight_mb=sum(p.numel() * p.element_size() for p in policy.parameters()) / 2**20,
+                torch_threads=torch.get_num_threads())
+
+
+def predicted(spec: dict[str, Any], cfg: Any) -> dict[str, Any]:
+    """The analytic model's numbers for this row (MB), or the reason it has none."""
+    from ..text import make_tokenizer, tokenize_prompts
+
+    tc = train_config(spec)
+    lora = {part: {"rank": getattr(tc.lora, part).rank, "targets": getattr(tc.lora, part).target_modules}
+            for part in ("backbone", "expert")}
+    text = int(tokenize_prompts(make_tokenizer(cfg.tokenizer), [TASK], cfg.max_text_len)[1].shape[1])
+    device = "cuda" if str(spec.get("device", "cpu")).startswith("cuda") else "cpu"
+    try:
+        est = estimate(Setup(cfg, regime=spec.get("regime", "full-ft"), batch=spec["batch"],
+                             checkpointing=bool(spec.get("checkpointing")), precision=tc.precision, device=device,
+                             lora=lora, text_tokens=text))
+    except NotImplementedError as e:
+        return {"model_note": str(e)}
+    mb = 2 ** 20
+    return {"model_peak_mb": est["peak"] / mb, "model_weights_mb": est["weights"] / mb,
+            "model_activations_mb": est["activations"] / mb, "model_saved_in_forward_mb": est["saved_in_forward"] / mb,
+            "model_peak_phase": est["peak_phase"]}
 
 
 def measure(spec: dict[str, Any]) -> dict[str, Any]:
     """Time ``spec["steps"]`` training steps of one configuration, and its peak memory, in this process."""
     device = spec.get("device", "cpu")
+    bf16 = _precision(spec.get("dtype", "float32")) == "bf16"
     cfg, policy, batch, opt = _setup(spec)
     on_cuda = torch.device(device).type == "cuda"
     gc.collect()
@@ -128,8 +221,11 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
         torch.cuda.reset_peak_memory_stats(device)
         cuda_before = torch.cuda.memory_allocated(device)
     times, loss = [], float("nan")
-    for i in range(spec["warmup"] + spec["steps"]):
-        ms, loss = _step(policy, batch, opt, device)
+    n = spec["warmup"] + spec["steps"]
+    counter = None
+    for i in range(n):
+        counter = SavedTensors(policy) if spec.get("count_saved") and i == n - 1 else None
+        ms, loss = _step(policy, batch, opt, device, bf16, counter)
         if i >= spec["warmup"]:
             times.append(ms)
     out = summarize(times)
@@ -139,9 +235,13 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
     out["rss_before_mb"] = rss_before
     out["rss_delta_mb"] = None if rss_before is None else peak - rss_before
     out["rss_peak_since"] = "first step" if reset_ok else "process start"
+    if counter is not None:
+        out["saved_in_forward_mb"] = counter.bytes / 2**20
     if on_cuda:
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
         out["cuda_delta_mb"] = out["cuda_peak_mb"] - cuda_before / 2**20
+        out["cuda_before_mb"] = cuda_before / 2**20
+    out.update(predicted(spec, cfg))
     return out
 
 
@@ -152,7 +252,7 @@ def measure_interleaved(specs: Sequence[dict[str, Any]], steps: int, warmup: int
     times: dict[str, list[float]] = {k: [] for k in built}
     for i in range(warmup + steps):
         for name, (spec, cfg, policy, batch, opt) in built.items():
-            ms, _ = _step(policy, batch, opt, spec.get("device", "cpu"))
+            ms, _ = _step(policy, batch, opt, spec.get("device", "cpu"), _precision(spec.get("dtype", "float32")) == "bf16")
             if i >= warmup:
                 times[name].append(ms)
     return {name: dict(summarize(times[name]), **_describe(spec, cfg, policy), timing="interleaved")
@@ -175,44 +275,61 @@ def _child(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------
 # the benchmark
 # ----------------------------------------------------------------------------------------------
-def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, batch: int = 8, steps: int = 10,
-              warmup: int = 2, threads: int | None = 2, device: str = "cpu", dtype: str = "float32",
+def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, batch: int | Sequence[int] = 8,
+              steps: int = 10, warmup: int = 2, threads: int | None = 2, device: str = "cpu", dtype: str = "float32",
               head: str = "flow", compress_layers: Sequence[int] = (1, 2, 4), rows: Sequence[str] | None = None,
+              regimes: Sequence[str] | None = None, checkpointing: Sequence[bool] = (False,),
               timing: str | None = None, isolate: bool = True, memory_steps: int = 2, timeout: float = 3600.0,
-              seed: int = 0, overrides: dict[str, Any] | None = None,
-              log: Callable[[str], None] | None = print) -> dict[str, Any]:
+              count_saved: bool = False, max_predicted_gb: float | None = None, seed: int = 0,
+              overrides: dict[str, Any] | None = None, log: Callable[[str], None] | None = print) -> dict[str, Any]:
     """Step time and peak memory per configuration (``rows``: a subset of the names, default all).
 
-    ``timing="interleaved"`` (default on CPU): step times from all configurations in this process,
-    round-robin; peak memory from a short run (``memory_steps``) per configuration in its own
-    subprocess (``isolate``, else in this process: approximate). ``timing="isolated"`` (default
-    on CUDA, where one process cannot hold every configuration of a large preset): times and
-    memory from each configuration's subprocess.
+    ``regimes`` x modes x ``checkpointing`` x ``batch`` (one or several sizes) give the rows.
+    ``timing="interleaved"`` (default on CPU without regimes): step times from all configurations
+    in this process, round-robin; peak memory from a short run (``memory_steps``) per
+    configuration in its own subprocess (``isolate``, else in this process: approximate).
+    ``timing="isolated"`` (default on CUDA and with regimes, where one process cannot hold every
+    configuration of a large preset): times and memory from each configuration's subprocess.
+    ``max_predicted_gb``: skip rows the memory model predicts above it (a shared machine).
     """
     log = log or (lambda s: None)
-    timing = timing or ("isolated" if device.startswith("cuda") else "interleaved")
+    timing = timing or ("isolated" if device.startswith("cuda") or regimes else "interleaved")
     if timing not in ("interleaved", "isolated"):
         raise ValueError(f"timing must be 'interleaved' or 'isolated', got {timing!r}")
+    _precision(dtype)
+    batches = [int(batch)] if isinstance(batch, int) else [int(b) for b in batch]
     num_layers = bench_config(preset, **(overrides or {})).num_layers
     result: dict[str, Any] = {
-        "benchmark": "train", "preset": preset, "frames": frames, "views": views, "batch": batch, "steps": steps,
-        "warmup": warmup, "threads": threads, "device": device, "dtype": dtype, "head": head, "timing": timing,
-        "memory_isolated": isolate, "overrides": overrides or {}, "machine": machine_info(device), "rows": {}, "skipped": {},
+        "benchmark": "train", "preset": preset, "frames": frames, "views": views, "batch": batches[0] if len(batches) == 1
+        else batches, "steps": steps, "warmup": warmup, "threads": threads, "device": device, "dtype": dtype,
+        "head": head, "timing": timing, "memory_isolated": isolate, "regimes": list(regimes) if regimes else None,
+        "checkpointing": [bool(c) for c in checkpointing], "overrides": overrides or {},
+        "machine": machine_info(device), "rows": {}, "skipped": {},
     }
     specs = []
-    for row in train_rows(compress_layers):
-        if rows is not None and row["name"] not in rows:
-            continue
-        n = row.get("compress_layer")
-        if n is not None and not 1 <= n < num_layers:
-            result["skipped"][row["name"]] = f"n={n} needs 1 <= n < {num_layers} (the preset's blocks)"
-            continue
-        specs.append(dict(row, preset=preset, frames=frames, views=views, batch=batch, steps=steps, warmup=warmup,
-                          threads=threads, device=device, dtype=dtype, head=head, seed=seed,
-                          overrides=overrides or {}))
+    for row in train_rows(compress_layers, regimes, checkpointing):
+        for b in batches:
+            name = row["name"] + (f"/b{b}" if len(batches) > 1 else "")
+            if rows is not None and row["name"] not in rows and name not in rows:
+                continue
+            n = row.get("compress_layer")
+            if n is not None and not 1 <= n < num_layers:
+                result["skipped"][name] = f"n={n} needs 1 <= n < {num_layers} (the preset's blocks)"
+                continue
+            spec = dict(row, name=name, preset=preset, frames=frames, views=views, batch=b, steps=steps,
+                        warmup=warmup, threads=threads, device=device, dtype=dtype, head=head, seed=seed,
+                        count_saved=count_saved, overrides=overrides or {})
+            if max_predicted_gb is not None:
+                cfg = bench_config(preset, mode=row["mode"], frames=1 if row["mode"] == "single" else frames,
+                                   views=views, head=head, compress_layer=n, **(overrides or {}))
+                gb = predicted(spec, cfg).get("model_peak_mb", 0.0) / 1024
+                if gb > max_predicted_gb:
+                    result["skipped"][name] = f"the memory model predicts {gb:.1f} GB > --max-predicted-gb {max_predicted_gb}"
+                    continue
+            specs.append(spec)
     timed = {}
     if timing == "interleaved" and specs:
-        log(f"  step times: {', '.join(s['name'] for s in specs)} interleaved, {steps} steps of batch {batch}")
+        log(f"  step times: {', '.join(s['name'] for s in specs)} interleaved, {steps} steps")
         timed = measure_interleaved(specs, steps, warmup)
     for spec in specs:
         if timing == "interleaved":
@@ -229,35 +346,57 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
             row = {**{k: v for k, v in row.items() if k not in timed[spec["name"]]}, **timed[spec["name"]]}
         result["rows"][spec["name"]] = row
     result["rows"] = {k: v for k, v in result["rows"].items() if v}
-    med = {k: v["median_ms"] for k, v in result["rows"].items()}
-    if "full" in med:
-        result["ratios"] = {k: {"speedup_vs_full": med["full"] / v} for k, v in med.items()}
-        mem_key = "cuda_delta_mb" if device.startswith("cuda") else "rss_delta_mb"
-        full_mem = result["rows"]["full"].get(mem_key)
-        for k, r in result["rows"].items():
-            if full_mem and r.get(mem_key):
-                result["ratios"][k]["memory_vs_full"] = r[mem_key] / full_mem
-        if "contextvla-n2" in med:
-            s = result["ratios"]["contextvla-n2"]["speedup_vs_full"]
-            result["targets"] = {"n2_speedup_vs_full >= 3": {"value": s, "met": s >= 3.0}}
+    _ratios(result)
     return result
+
+
+def _ratios(result: dict[str, Any]) -> None:
+    """Speed and memory of every row against the ``full`` row of the same regime / checkpointing / batch."""
+    mem_key = "cuda_delta_mb" if result["device"].startswith("cuda") else "rss_delta_mb"
+    rows = result["rows"]
+    ratios, targets = {}, {}
+    for name, r in rows.items():
+        parts = name.split("/")
+        mode_part = parts[1] if len(parts) > 1 else parts[0]
+        base = mode_part.split("+")[0]
+        full_name = name.replace(base, "full", 1)
+        ref = rows.get(full_name)
+        if ref is None or not r.get("median_ms"):
+            continue
+        ratios[name] = {"speedup_vs_full": ref["median_ms"] / r["median_ms"]}
+        if ref.get(mem_key) and r.get(mem_key):
+            ratios[name]["memory_vs_full"] = r[mem_key] / ref[mem_key]
+        if base == "contextvla-n2":
+            key = "n2_speedup_vs_full >= 3" if name == "contextvla-n2" else f"{name}: n2_speedup_vs_full >= 3"
+            targets[key] = {"value": ratios[name]["speedup_vs_full"],
+                                                        "met": ratios[name]["speedup_vs_full"] >= 3.0}
+    if ratios:
+        result["ratios"] = ratios
+    if targets:
+        result["targets"] = targets
 
 
 def format_table(result: dict[str, Any]) -> str:
     cuda = result["device"].startswith("cuda")
     mem = "cuda_delta_mb" if cuda else "rss_delta_mb"
     peak = "cuda_peak_mb" if cuda else "peak_rss_mb"
-    lines = [f"training step (forward + backward + AdamW): preset {result['preset']}, {result['frames']} frames x "
-             f"{result['views']} views, batch {result['batch']}, {result['device']} {result['dtype']}, "
+    width = max([16] + [len(n) for n in result["rows"]])
+    lines = [f"training step (zero_grad + forward + backward + AdamW): preset {result['preset']}, {result['frames']} "
+             f"frames x {result['views']} views, batch {result['batch']}, {result['device']} {result['dtype']}, "
              f"{result['threads']} threads, median of {result['steps']} ({result['timing']})",
-             f"  {'row':<16} {'median ms':>10} {'p90 ms':>9} {'speedup vs full':>16} {'peak MB':>9} {'delta MB':>9}"]
+             f"  {'row':<{width}} {'median ms':>10} {'vs full':>8} {'peak MB':>9} {'delta MB':>9} {'model MB':>9} "
+             f"{'saved MB':>9} {'model saved':>11}"]
     for name, r in result["rows"].items():
         sp = result.get("ratios", {}).get(name, {}).get("speedup_vs_full")
-        lines.append(f"  {name:<16} {r['median_ms']:>10.1f} {r['p90_ms']:>9.1f} "
-                     f"{'' if sp is None else f'{sp:.2f}x':>16} {r.get(peak) or float('nan'):>9.0f} "
-                     f"{r.get(mem) if r.get(mem) is not None else float('nan'):>9.0f}")
+
+        def num(key: str, fmt: str = ".0f") -> str:
+            return "" if r.get(key) is None else format(r[key], fmt)
+
+        lines.append(f"  {name:<{width}} {num('median_ms', '.1f'):>10} {'' if sp is None else f'{sp:.2f}x':>8} "
+                     f"{num(peak):>9} {num(mem):>9} {num('model_peak_mb'):>9} {num('saved_in_forward_mb'):>9} "
+                     f"{num('model_saved_in_forward_mb'):>11}")
     for name, why in result["skipped"].items():
-        lines.append(f"  {name:<16} skipped: {why}")
+        lines.append(f"  {name:<{width}} skipped: {why}")
     for name, t in result.get("targets", {}).items():
         lines.append(f"  target {name}: {t['value']:.2f} ({'met' if t['met'] else 'MISSED'})")
     return "\n".join(lines)
