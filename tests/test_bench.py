@@ -131,3 +131,25 @@ def test_train_bench_regimes_checkpointing_and_the_memory_model():
     assert not skipped["rows"] and "predicts" in skipped["skipped"]["lora/full"]
     with pytest.raises(ValueError, match="regime"):
         train_step.run_train("tiny", regimes=["qlora"], log=None)
+
+
+def test_bench_memory_table_comparison_and_plot(tmp_path):
+    pytest.importorskip("peft")
+    measured = tmp_path / "m.json"
+    res = train_step.run_train("tiny", frames=4, batch=1, steps=1, warmup=0, compress_layers=[2], regimes=["lora"],
+                               checkpointing=[False], rows=["full", "contextvla-n2"], isolate=False, count_saved=True,
+                               dtype="bfloat16", log=None)
+    train_step.write_outputs(res, measured)
+    out = tmp_path / "mem.json"
+    assert main(["bench", "memory", "--preset", "tiny", "--frames", "4", "--measured", str(measured),
+                 "--out", str(out)]) == 0
+    mem = json.loads(out.read_text())
+    regimes = {r["regime"] for r in mem["gpu_table"]}
+    assert regimes == {"full-ft", "lora", "lora-frozen-vision", "expert-only"}
+    row = next(r for r in mem["gpu_table"] if r["regime"] == "lora" and r["mode"] == "full" and r["checkpointing"])
+    assert row["peak_gb_b4"] > row["peak_gb_b1"] > row["weights_gb"] and row["max_batch_within_budget"] > 4
+    assert {m["row"] for m in mem["measured"]} == {"lora/full", "lora/contextvla-n2"}
+    assert all(0.95 < m["saved_ratio"] < 1.05 for m in mem["measured"])
+    curves = mem["history"]["gpu_bf16_batch1_activations_gb"]["lora"]
+    assert curves["full"][0] == curves["contextvla"][0] and curves["full"][-1] > curves["contextvla"][-1]
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"

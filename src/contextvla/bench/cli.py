@@ -6,6 +6,7 @@ Examples::
     contextvla bench latency --preset pi0 --device cuda --dtype bfloat16 --out outputs/bench/latency-pi0.json
     contextvla bench train --preset cpu-small --batch 8 --out outputs/bench/train.json
     contextvla bench data --workers 2 --out outputs/bench/data.json
+    contextvla bench memory --preset pi0 --measured outputs/finetune-memory/*.json --out outputs/bench/memory.json
 """
 
 from __future__ import annotations
@@ -73,6 +74,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tr.add_argument("--max-predicted-gb", type=float, default=None,
                     help="skip rows the analytic memory model predicts above this peak (shared machines)")
 
+    me = sub.add_parser("memory", help="fine-tuning memory: the GPU table from the analytic model, the model against "
+                                       "measured `bench train` rows, peak memory vs history length",
+                        description="Analytic fine-tuning memory (bench/memory_model.py) for regimes x modes x "
+                                    "checkpointing, checked against measured `bench train` JSON files.")
+    me.add_argument("--preset", default="pi0", help="policy preset (default pi0)")
+    me.add_argument("--frames", type=int, default=8, help="frames of the multi-frame rows (default 8)")
+    me.add_argument("--views", type=int, default=2, help="camera views (default 2)")
+    me.add_argument("--budget-gb", type=float, default=22.0, help="GPU memory budget for the largest batch (default 22)")
+    me.add_argument("--measured", nargs="*", default=[], help="`bench train` JSON files to compare with the model")
+    me.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override (as for bench latency)")
+    me.add_argument("--out", default="outputs/bench/memory.json", help="JSON output (PNG next to it)")
+
     da = sub.add_parser("data", help="data-loader throughput (samples/s of multi-frame windows)",
                         description="Samples/s of multi-frame, multi-camera windows through a torch DataLoader.")
     da.add_argument("--root", default=None, help="a LeRobot v3 dataset directory (default: a synthetic one)")
@@ -118,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
             return _latency(args)
         if cmd == "train":
             return _train(args)
+        if cmd == "memory":
+            return _memory(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -157,6 +173,17 @@ def _train(args: argparse.Namespace) -> int:
     print(train_step.format_table(result))
     out, png = train_step.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def _memory(args: argparse.Namespace) -> int:
+    from . import memory_report
+
+    result = memory_report.run_memory(args.preset, measured=args.measured, frames=args.frames, views=args.views,
+                                      budget_gb=args.budget_gb, overrides=parse_overrides(args.overrides))
+    print(memory_report.format_table(result))
+    out, png = memory_report.write_outputs(result, args.out)
+    print(f"wrote {out} and {png}")
     return 0
 
 

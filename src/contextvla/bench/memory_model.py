@@ -422,10 +422,11 @@ def estimate(s: Setup) -> dict[str, Any]:
 
 
 def history_curve(config: Any, modes: Sequence[str] = ("full", "contextvla"), frames: Sequence[int] = (1, 2, 4, 8),
-                  **setup: Any) -> dict[str, list[float]]:
-    """Predicted peak GiB against history length (frames, current included) per mode."""
+                  key: str = "peak", **setup: Any) -> dict[str, list[float]]:
+    """Predicted GiB (``key``: "peak" or "activations") against history length (frames, current
+    included; 1 = single) per mode."""
     out: dict[str, list[float]] = {}
     for mode in modes:
         out[mode] = [estimate(Setup(config.replace(mode="single" if f == 1 else mode, num_frames=f),
-                                    **setup))["peak_gib"] for f in frames]
+                                    **setup))[key] / GB for f in frames]
     return out

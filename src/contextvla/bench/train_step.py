@@ -310,7 +310,8 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
     for row in train_rows(compress_layers, regimes, checkpointing):
         for b in batches:
             name = row["name"] + (f"/b{b}" if len(batches) > 1 else "")
-            if rows is not None and row["name"] not in rows and name not in rows:
+            mode_name = row["name"].split("/", 1)[-1].split("+")[0]  # "lora/full+ckpt" -> "full"
+            if rows is not None and not {row["name"], name, mode_name} & set(rows):
                 continue
             n = row.get("compress_layer")
             if n is not None and not 1 <= n < num_layers:
