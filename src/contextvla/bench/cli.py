@@ -58,9 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tr.add_argument("--head", default="flow", help="action head (default flow)")
     tr.add_argument("--compress-layers", default="1,2,4", help="n values for contextvla (default 1,2,4)")
     tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2)")
-    tr.add_argument("--timing", choices=["interleaved", "isolated"], default=None,
+    tr.add_argument("--timing", choices=["interleaved", "isolated", "sweep"], default=None,
                     help="interleaved: all configurations round-robin in this process (default on CPU); isolated: "
-                         "each in its own subprocess (default on CUDA)")
+                         "each in its own subprocess (default on CUDA and with --regimes); sweep: every row in this "
+                         "process, one policy per regime (fast on a GPU; CPU RSS is then not per row)")
     tr.add_argument("--memory-steps", type=int, default=2, help="steps of the per-configuration memory run when "
                     "timing is interleaved (default 2)")
     tr.add_argument("--in-process", action="store_true",

@@ -259,6 +259,63 @@ def measure_interleaved(specs: Sequence[dict[str, Any]], steps: int, warmup: int
             for name, (spec, cfg, policy, batch, opt) in built.items()}
 
 
+def measure_sweep(specs: Sequence[dict[str, Any]], log: Callable[[str], None] = print) -> dict[str, dict[str, Any]]:
+    """Every row in this process, one policy per regime (the modes, batch sizes and checkpointing of a
+    regime change no parameter): for a GPU, where a fresh process per row costs more than the row.
+    Per row: ``warmup`` untimed steps, then the peak-memory counter is reset and ``steps`` timed
+    steps run (steady state: AdamW's states exist). A row that runs out of memory is recorded as
+    such. CUDA's ``max_memory_allocated`` is exact this way; a CPU's peak RSS is not (freed memory
+    stays resident), so CPU rows from a sweep carry no RSS numbers."""
+    from ..train.setup import set_gradient_checkpointing
+    from .latency import shared_view
+
+    out: dict[str, dict[str, Any]] = {}
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for spec in specs:
+        groups.setdefault(spec.get("regime", "full-ft"), []).append(spec)
+    for regime, group in groups.items():
+        first = group[0]
+        device = first.get("device", "cpu")
+        on_cuda = torch.device(device).type == "cuda"
+        bf16 = _precision(first.get("dtype", "float32")) == "bf16"
+        log(f"  {regime}: building the policy for {len(group)} rows")
+        cfg, policy, _, opt = _setup(dict(first, mode="full"))
+        for spec in group:
+            view = shared_view(policy, mode=spec["mode"], num_frames=1 if spec["mode"] == "single" else spec["frames"],
+                               **({"compress_layer": spec["compress_layer"]} if spec.get("compress_layer") else {}))
+            set_gradient_checkpointing(view, bool(spec.get("checkpointing")))
+            batch = _batch(view.config, spec["batch"], spec.get("seed", 0) + 1)
+            row: dict[str, Any] = {}
+            try:
+                gc.collect()
+                if on_cuda:
+                    torch.cuda.empty_cache()
+                for _ in range(spec["warmup"]):
+                    _step(view, batch, opt, device, bf16)
+                if on_cuda:
+                    torch.cuda.synchronize(device)
+                    torch.cuda.reset_peak_memory_stats(device)
+                times = [_step(view, batch, opt, device, bf16)[0] for _ in range(spec["steps"])]
+                row = dict(summarize(times), **_describe(spec, view.config, policy), timing="sweep")
+                if on_cuda:
+                    row["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+                    row["cuda_reserved_mb"] = torch.cuda.max_memory_reserved(device) / 2**20
+                row.update(predicted(spec, view.config))
+            except torch.OutOfMemoryError as e:
+                row = dict(_describe(spec, view.config, policy), out_of_memory=str(e).splitlines()[0][:300],
+                           **predicted(spec, view.config))
+            finally:
+                opt.zero_grad(set_to_none=True)
+                del batch
+            log(f"  {spec['name']}: " + (f"{row['median_ms']:.0f} ms" if "median_ms" in row else "out of memory"))
+            out[spec["name"]] = row
+        del policy, opt
+        gc.collect()
+        if on_cuda:
+            torch.cuda.empty_cache()
+    return out
+
+
 def _child(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "contextvla.bench.train_step", "--child", json.dumps(spec)]
     env = dict(os.environ)
@@ -290,12 +347,13 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
     configuration in its own subprocess (``isolate``, else in this process: approximate).
     ``timing="isolated"`` (default on CUDA and with regimes, where one process cannot hold every
     configuration of a large preset): times and memory from each configuration's subprocess.
-    ``max_predicted_gb``: skip rows the memory model predicts above it (a shared machine).
+    ``timing="sweep"``: every row in this process, one policy per regime (:func:`measure_sweep`: for
+    a GPU). ``max_predicted_gb``: skip rows the memory model predicts above it (a shared machine).
     """
     log = log or (lambda s: None)
     timing = timing or ("isolated" if device.startswith("cuda") or regimes else "interleaved")
-    if timing not in ("interleaved", "isolated"):
-        raise ValueError(f"timing must be 'interleaved' or 'isolated', got {timing!r}")
+    if timing not in ("interleaved", "isolated", "sweep"):
+        raise ValueError(f"timing must be 'interleaved', 'isolated' or 'sweep', got {timing!r}")
     _precision(dtype)
     batches = [int(batch)] if isinstance(batch, int) else [int(b) for b in batch]
     num_layers = bench_config(preset, **(overrides or {})).num_layers
@@ -328,6 +386,11 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
                     result["skipped"][name] = f"the memory model predicts {gb:.1f} GB > --max-predicted-gb {max_predicted_gb}"
                     continue
             specs.append(spec)
+    if timing == "sweep":
+        result["rows"] = measure_sweep(specs, log)
+        result["memory_isolated"] = False
+        _ratios(result)
+        return result
     timed = {}
     if timing == "interleaved" and specs:
         log(f"  step times: {', '.join(s['name'] for s in specs)} interleaved, {steps} steps")

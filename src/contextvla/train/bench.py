@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import platform
 import tempfile
 import time
@@ -116,3 +117,65 @@ def _time_steps(trainer: Any, steps: int, warmup: int) -> dict[str, Any]:
     per_step = trainer.per_device_batch * trainer.cfg.grad_accum_steps  # what this process's loader must supply
     return {"steps_per_s": steps / seconds, "samples_per_s": steps * per_step / seconds, "seconds": seconds,
             "steps": steps, "samples_per_step_per_process": per_step}
+
+
+class SyntheticWindows(torch.utils.data.Dataset):
+    """In-memory random samples shaped for a policy (its cameras, frames, image size, state /
+    action dims): trains the real trainer without a dataset on disk or a video decoder."""
+
+    def __init__(self, policy_config: Any, size: int = 256, seed: int = 0):
+        self.cfg, self.size, self.seed = policy_config, int(size), int(seed)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        cfg = self.cfg
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + i)
+        h, w = cfg.image_size
+        item: dict[str, Any] = {f"observation.images.{c}": torch.rand(cfg.input_frames, 3, h, w, generator=g)
+                                for c in cfg.cameras}
+        item["observation.state"] = torch.randn(cfg.state_dim, generator=g)
+        item["action"] = torch.randn(cfg.action_horizon, cfg.action_dim, generator=g)
+        item["task"] = "pick up the cube"
+        item["index"] = torch.tensor(i)
+        return item
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        return {k: {"mean": [0.0] * d, "std": [1.0] * d, "min": [-3.0] * d, "max": [3.0] * d, "q01": [-2.3] * d,
+                    "q99": [2.3] * d} for k, d in (("observation.state", self.cfg.state_dim),
+                                                   ("action", self.cfg.action_dim))}
+
+
+def train_in_memory(config: Any, *, overrides: Any = (), steps: int = 200, samples: int = 256) -> dict[str, Any]:
+    """``steps`` optimizer steps of the trainer on :class:`SyntheticWindows` (no checkpoint, no
+    final policy): steps/s, the loss at the start and the end, the device and its peak memory."""
+    from .loop import Trainer
+
+    cfg = _as_config(config, overrides)
+    with tempfile.TemporaryDirectory(prefix="contextvla-train-steps-") as tmp:
+        cfg = dataclasses.replace(
+            cfg, steps=steps, output_dir=str(Path(tmp) / "run"), overwrite=True,
+            checkpoint=dataclasses.replace(cfg.checkpoint, every=0, save_final=False),
+            logging=dataclasses.replace(cfg.logging, tensorboard=False, wandb=False, progress_bar=False,
+                                        loss_curve=False, every=max(1, steps // 10)),
+            dataset=dataclasses.replace(cfg.dataset, num_workers=0))
+        data = SyntheticWindows(cfg.policy_config(), samples, cfg.seed)
+        trainer = Trainer(cfg, dataset=data, stats=data.stats)
+        trainer.setup()
+        on_cuda = trainer.accelerator.device.type == "cuda"
+        if on_cuda:
+            torch.cuda.reset_peak_memory_stats()
+        t0 = time.perf_counter()
+        result = trainer.train()
+        seconds = time.perf_counter() - t0
+        records = [json.loads(x) for x in (Path(result.run_dir) / "metrics.jsonl").read_text().splitlines()]
+    out = {"steps": result.step, "seconds": seconds, "steps_per_s": result.step / seconds,
+           "first_loss": records[0]["loss"] if records else None, "last_loss": result.loss,
+           "device": str(trainer.accelerator.device), "precision": trainer.precision,
+           "batch_size": cfg.batch_size, "policy_preset": trainer.policy_config.preset,
+           "parameters": trainer.param_counts}
+    if on_cuda:
+        out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    return out

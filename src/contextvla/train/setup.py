@@ -261,12 +261,17 @@ def set_gradient_checkpointing(policy: nn.Module, enabled: bool) -> None:
     """Recompute the backbone, expert and vision blocks in the backward pass."""
     policy.gradient_checkpointing = bool(enabled)  # context.py's blocks and the head's suffix layers
     vlm = getattr(policy.backbone, "vlm", None)
-    if enabled and vlm is not None:
-        # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
-        if hasattr(vlm, "activation_checkpointing_enable"):  # transformers >= 5.x
+    if vlm is None:
+        return
+    # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
+    new = hasattr(vlm, "activation_checkpointing_enable")  # transformers >= 5.x
+    if enabled:
+        if new:
             vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
         elif hasattr(vlm, "gradient_checkpointing_enable"):
             vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    elif getattr(vlm, "is_gradient_checkpointing", False):
+        vlm.activation_checkpointing_disable() if new else vlm.gradient_checkpointing_disable()
 
 
 def prepare_for_training(policy: nn.Module, cfg: TrainConfig, precision: str) -> dict[str, Any]:
