@@ -182,11 +182,13 @@ def cast_like_file(module: nn.Module, weights: str | Path) -> None:
 
 
 STACKS = (("vision", ("backbone.vlm.model.vision_tower.", "backbone.vlm.model.multi_modal_projector.",
-                      "backbone.vlm.model.visual.")), ("backbone", ("backbone.",)), ("head", ("head.",)))
+                      "backbone.vlm.model.visual.")), ("backbone", ("backbone.",)), ("expert", ("head.expert.",)),
+          ("head", ("head.",)))
 
 
 def uniform_stack_dtypes(module: nn.Module) -> list[str]:
-    """Upcast to float32 every stack (vision tower + projector, VLM decoder, head) whose weights
+    """Upcast to float32 every stack (vision tower + projector, VLM decoder, action expert, the head's
+    other layers; the model code casts between stacks) whose weights
     mix dtypes, e.g. a bf16 frozen base with fp32 fine-tuned parts: the model code runs each
     stack in the dtype of its weights (normalization layers may differ), so such a stack would
     only run under autocast. Lossless; returns the stacks it upcast."""

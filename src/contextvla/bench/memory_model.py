@@ -356,7 +356,7 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
     e_kind = "train" if "expert" in train else "lora" if lora else "frozen"
     e_rank, e_targets = (s.lora["expert"]["rank"], s.lora["expert"]["targets"]) if lora else (0, ())
     e_grads = 4 * dec_e.matrix_params if e_kind == "train" else 4 * lora_params(dec_e, e_rank, e_targets)
-    e_stream = 2 if s.precision == "bf16" else 4  # under autocast the expert's stream is bf16 (it starts with matmuls)
+    e_stream = 4 if e_kind == "train" or s.precision != "bf16" else 2  # the suffix is cast to the expert's weight dtype
     kv_e = dec_e.kv_heads * dec_e.head_dim
     rope("expert", l_exp, dec_e.head_dim, e_stream)
     for i in range(n_layers):
