@@ -270,7 +270,7 @@ def set_gradient_checkpointing(policy: nn.Module, enabled: bool) -> None:
             vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
         elif hasattr(vlm, "gradient_checkpointing_enable"):
             vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
-    elif getattr(vlm, "is_gradient_checkpointing", False):
+    elif getattr(vlm, "is_activation_checkpointing" if new else "is_gradient_checkpointing", False):
         vlm.activation_checkpointing_disable() if new else vlm.gradient_checkpointing_disable()
 
 
