@@ -41,7 +41,7 @@ def measured(preset, regime, precision, mode, batch=2, checkpointing=False):
 @pytest.mark.parametrize("precision", ["bf16", "fp32"])
 @pytest.mark.parametrize("regime", sorted(REGIMES))
 def test_activations_weights_and_trainable_counts(regime, precision):
-    for mode in ("single", "full", "contextvla"):
+    for mode in ("single", "full", "full_causal", "contextvla", "drop"):  # joint pass, split with and without m
         policy, saved, est = measured("tiny", regime, precision, mode)
         assert est["weights"] == sum(p.numel() * p.element_size() for p in policy.parameters()), mode
         assert est["trainable"] == sum(p.numel() for p in policy.parameters() if p.requires_grad), mode

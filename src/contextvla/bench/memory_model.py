@@ -327,30 +327,24 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
     def rope(name: str, tokens: int, head_dim: int, nbytes: int) -> None:  # cos and sin, shared by a stream's blocks
         segs.append(Segment(f"rotary cos/sin, {name}", 2 * b * tokens * head_dim * nbytes))
 
+    plan = backbone_blocks(cfg, l_past, l_cur, l_after)
     if kind != "none":
-        if l_past:
-            rope("past frames", l_past, dec_b.head_dim, stream)
-        rope("current", l_cur, dec_b.head_dim, stream)
-        if 0 < n_past < n_layers:  # recomputed where the past keys end
-            rope("current after n", l_after, dec_b.head_dim, stream)
-
-    # the past frames' blocks come first in forward (backward reaches them last: the weight copies and the
-    # gradients of a layer are attributed to its last / first visit)
-    for i in range(n_past if l_past else 0):
-        block(f"past frames, block {i}", l_past, l_past, last=i == n_past - 1 and cfg.mode != "contextvla",
-              layer_grads=0, layer_copies=copies)
-    for i in range(n_layers):
-        with_past = i < n_past and l_past > 0
-        block(f"current, block {i}", l_cur if i < n_past else l_after, (l_past + l_cur) if with_past else
-              (l_cur if i < n_past else l_after), last=i == n_layers - 1, layer_grads=grads,
-              layer_copies=0 if l_past and i < n_past else copies)
+        for stream_name, tokens in plan["ropes"]:
+            rope(stream_name, tokens, dec_b.head_dim, stream)
+    # forward order; backward reaches the blocks in reverse: a layer's gradients are allocated at its last
+    # block in forward order (the current stream), its weight copies are freed at its first (the past stream)
+    first_use = {}
+    for j, (name, layer, tokens, keys, last) in enumerate(plan["blocks"]):
+        first_use.setdefault(layer, j)
+    last_use = {layer: j for j, (_, layer, *_rest) in enumerate(plan["blocks"])}
+    for j, (name, layer, tokens, keys, last) in enumerate(plan["blocks"]):
+        block(name, tokens, keys, last, layer_grads=grads if last_use[layer] == j else 0,
+              layer_copies=copies if first_use[layer] == j else 0)
     if kind != "none" and not ckpt:  # the final norm's output reaches no loss (the flow head reads keys / values)
-        segs[-1].unreachable += b * l_after * (4 * t.hidden_size * (2 if kind == "train" else 1) + 4)
+        segs[-1].unreachable += b * plan["final_tokens"] * (4 * t.hidden_size * (2 if kind == "train" else 1) + 4)
     if ckpt and kind != "none":  # checkpointed blocks keep the keys / values later streams attend
-        keep = stream * 2 * dec_b.kv_heads * dec_b.head_dim * b * (
-            (l_past * n_past + (l_past + l_cur) * n_past) if l_past else l_cur * n_past) \
-            + stream * 2 * dec_b.kv_heads * dec_b.head_dim * b * l_after * (n_layers - n_past)
-        segs.insert(len(segs), Segment("kept keys / values", keep))
+        keep = stream * 2 * dec_b.kv_heads * dec_b.head_dim * b * sum(plan["kept_keys"])
+        segs.append(Segment("kept keys / values", keep))
 
     # --- the action expert: 1 state + H action tokens over [prefix keys at layer i, own] -------
     e_kind = "train" if "expert" in train else "lora" if lora else "frozen"
@@ -360,7 +354,7 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
     kv_e = dec_e.kv_heads * dec_e.head_dim
     rope("expert", l_exp, dec_e.head_dim, e_stream)
     for i in range(n_layers):
-        pk = ((l_past + l_cur) if l_past else l_cur) if i < n_past else l_after
+        pk = plan["prefix_keys"][i]
         full = decoder_block(dec_e, b, l_exp, pk + l_exp, e_kind, c, e_stream, e_rank, e_targets)
         full_copies = full + weight_copies(dec_e, e_kind, c, e_rank, e_targets)
         work = _grad_work(b * l_exp, e.hidden_size, e.intermediate_size, c)
@@ -376,6 +370,41 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
     io += 2 * (a * w + 3 * w * w + w * a + cfg.max_state_dim * w) * (c == 2)
     segs.append(Segment("expert input / output projections", io, 4 * (3 * w * w + 2 * a * w)))
     return segs, forward_work
+
+
+def backbone_blocks(cfg: Any, l_past: int, l_cur: int, l_after: int) -> dict[str, Any]:
+    """The decoder blocks a step runs, as ``context.py`` runs them (PaliGemma: bidirectional
+    native attention): (name, layer, tokens, keys, last-of-its-stream) in forward order, the
+    streams' rotary tables, the keys each layer leaves to the expert, and the keys checkpointed
+    blocks keep alive."""
+    from ..context import past_is_cacheable
+
+    n_layers, n_past = cfg.num_layers, cfg.past_layers
+    blocks, ropes, kept = [], [], []
+    if l_past and not past_is_cacheable(cfg, "bidirectional"):  # `full`: one joint sequence through every block
+        joint = l_past + l_cur
+        ropes.append(("joint", joint))
+        blocks = [(f"all frames + text, block {i}", i, joint, joint, i == n_layers - 1) for i in range(n_layers)]
+        return {"blocks": blocks, "ropes": ropes, "prefix_keys": [joint] * n_layers, "final_tokens": joint,
+                "kept_keys": [joint] * n_layers}
+    if l_past:  # the past on its own through blocks < n_past (its output feeds only the context token)
+        ropes.append(("past frames", l_past))
+        blocks += [(f"past frames, block {i}", i, l_past, l_past, i == n_past - 1 and cfg.mode != "contextvla")
+                   for i in range(n_past)]
+        kept += [l_past] * n_past
+    ropes.append(("current", l_cur))
+    if 0 < n_past < n_layers and l_past:
+        ropes.append(("current after n", l_after))
+    prefix_keys = []
+    for i in range(n_layers):
+        with_past = i < n_past and l_past > 0
+        tokens = l_cur if (i < n_past or not l_past) else l_after
+        keys = l_past + l_cur if with_past else tokens
+        blocks.append((f"current, block {i}", i, tokens, keys, i == n_layers - 1))
+        prefix_keys.append(keys)
+        kept.append(keys)
+    return {"blocks": blocks, "ropes": ropes, "prefix_keys": prefix_keys,
+            "final_tokens": l_after if l_past else l_cur, "kept_keys": kept}
 
 
 def _grad_work(tokens: int, width: int, mlp: int, c: int) -> int:
