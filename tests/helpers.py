@@ -56,3 +56,21 @@ class InProcessTrain:
 
     def wait(self):
         return self.returncode
+
+
+def library_layer(block, config, index=0):
+    """The transformers decoder layer holding a ``blocks.DecoderBlock``'s weights: the reference our
+    blocks are checked against (``config``: the decoder's Hugging Face config)."""
+    from transformers.models.gemma.modeling_gemma import GemmaDecoderLayer
+
+    layer = GemmaDecoderLayer(config, index)
+    layer.load_state_dict(block.state_dict())
+    return layer.to(next(block.parameters()).dtype).eval()
+
+
+def library_decoder(module, config):
+    """A fresh copy of a Hugging Face decoder model (``module``'s class, e.g. GemmaModel) with its
+    weights: its layers are the library's own, ``forward`` the library's (the reference)."""
+    ref = type(module)(config)
+    ref.load_state_dict(module.state_dict())
+    return ref.to(next(module.parameters()).dtype).eval()

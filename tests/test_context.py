@@ -6,7 +6,7 @@ import torch
 from contextvla import ContextVLAPolicy, context
 from contextvla.backbones import blocks
 
-from helpers import fixed_noise, random_batch, with_changed_frame
+from helpers import fixed_noise, library_decoder, library_layer, random_batch, with_changed_frame
 
 
 def make(cfg, **overrides):
@@ -112,9 +112,9 @@ def joint_hidden_at_n(policy, batch):
     additive = torch.zeros(mask.shape, dtype=h.dtype).masked_fill(~mask, torch.finfo(h.dtype).min)[:, None]
     cos, sin = bb.rotary(h, pos)
     keys = []
-    for layer in bb.layers[: cfg.compress_layer]:
+    for i, layer in enumerate(bb.layers[: cfg.compress_layer]):
         keys.append(blocks.project(layer, h, cos, sin)[1])
-        h = layer(h, attention_mask=additive, position_embeddings=(cos, sin))
+        h = library_layer(layer, bb.vlm.config.text_config, i)(h, attention_mask=additive, position_embeddings=(cos, sin))
     return h, keys, t * ft
 
 
@@ -168,7 +168,8 @@ def test_single_is_the_backbones_own_bidirectional_prefix(tiny_config):
     pos = torch.cumsum(valid.long(), dim=1) - 1
     additive = torch.zeros(2, 1, h.shape[1], h.shape[1]).masked_fill(~valid[:, None, None, :], torch.finfo(h.dtype).min)
     with torch.no_grad():
-        ref = bb.language_model(inputs_embeds=h, position_ids=pos, attention_mask=additive).last_hidden_state
+        lm = library_decoder(bb.language_model, bb.vlm.config.text_config)
+        ref = lm(inputs_embeds=h, position_ids=pos, attention_mask=additive).last_hidden_state
         prefix = policy.encode(obs)
     torch.testing.assert_close(prefix.hidden[valid], ref[valid], atol=1e-5, rtol=1e-5)
     assert torch.equal(prefix.next_position, valid.sum(dim=1))

@@ -15,7 +15,7 @@ from contextvla.backbones import qwen_checkpoint as qc
 from contextvla.backbones.qwen2_5_vl import Qwen25VLBackbone, hf_config
 from contextvla.tokenizers.fast import FASTTokenizer
 
-from helpers import random_batch, smooth_chunks, with_changed_frame
+from helpers import library_decoder, random_batch, smooth_chunks, with_changed_frame
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 
@@ -143,10 +143,11 @@ def test_single_mode_equals_library_forward(views):
     bb = backbone(cfg)
     images = torch.rand(2, views, 3, 32, 32, generator=torch.Generator().manual_seed(1))
     ids, valid = text_batch()
+    lib = library_decoder(bb.vlm, bb.vlm.config)  # the same weights in the library's own layers
     with torch.no_grad():
         prefix, logits = our_single(bb, cfg, images, ids, valid)
         if views == 1:
-            hidden_ref, logits_ref, valid_full = library_logits(bb.vlm, bb, images, ids, valid)
+            hidden_ref, logits_ref, valid_full = library_logits(lib, bb, images, ids, valid)
         else:  # get_rope_index merges adjacent images into one group: give it the per-image rule, chained
             inputs, valid_full = library_inputs(bb, images, ids, valid)
             grid = inputs["image_grid_thw"][0]
@@ -155,8 +156,8 @@ def test_single_mode_equals_library_forward(views):
             n_img = views * bb.tokens_per_image
             text = torch.arange(ids.shape[1]).expand(3, 2, -1) + 8
             inputs["position_ids"] = torch.cat([chained[:, None].expand(3, 2, -1), text], dim=-1)
-            out = bb.vlm.model(**inputs, attention_mask=valid_full.long())  # the library's own causal mask
-            hidden_ref, logits_ref = out.last_hidden_state, bb.vlm.lm_head(out.last_hidden_state)
+            out = lib.model(**inputs, attention_mask=valid_full.long())  # the library's own causal mask
+            hidden_ref, logits_ref = out.last_hidden_state, lib.lm_head(out.last_hidden_state)
     assert prefix.hidden.shape == hidden_ref.shape
     torch.testing.assert_close(prefix.hidden[valid_full], hidden_ref[valid_full], atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(logits[valid_full], logits_ref[valid_full], atol=1e-4, rtol=1e-4)
@@ -181,7 +182,7 @@ def test_causal_backbone_modes_equal_one_library_pass(mode):
         h = torch.cat([emb.reshape(b, t * ft, -1), bb.embed_text(ids)], dim=1)
         pos = torch.cat([bb.visual_positions(b, 0, t * ft, h.device), bb.text_positions(t * ft, valid)], dim=-1)
         valid_full = torch.cat([(~pad).repeat_interleave(ft, dim=1), valid], dim=1)
-        lm = bb.vlm.model.language_model
+        lm = library_decoder(bb.vlm.model.language_model, bb.vlm.config.text_config)  # the library's own layers
         out = lm(inputs_embeds=h, position_ids=pos, attention_mask=causal_mask(valid_full), output_hidden_states=True)
     n_past = (t - 1) * ft
     own = torch.cat([torch.ones(b, ft, dtype=torch.bool), valid], dim=1)

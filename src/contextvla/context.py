@@ -70,7 +70,6 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
-from .backbones import blocks
 from .config import MODES, ContextVLAConfig
 
 CONTEXT, VISUAL, TEXT = 0, 1, 2
@@ -341,15 +340,12 @@ def _run(backbone: nn.Module, cfg: ContextVLAConfig, h: torch.Tensor, pos: torch
 
 def _block(layer: nn.Module, h: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor,
            past_kv: tuple[torch.Tensor, torch.Tensor] | None, checkpoint: bool):
-    """One backbone block; keys/values of ``past_kv`` (if any) are prepended. Returns (h, k, v) with
-    k, v the keys/values this layer attended over (past + own)."""
+    """One backbone block (a ``blocks.DecoderBlock`` call); keys/values of ``past_kv`` (if any) are
+    prepended. Returns (h, k, v) with k, v the keys/values this layer attended over (past + own)."""
 
     def run(h):
-        q, k, v = blocks.project(layer, h, cos, sin)
-        if past_kv is not None:
-            k = torch.cat([past_kv[0], k], dim=2)
-            v = torch.cat([past_kv[1], v], dim=2)
-        return blocks.finish(layer, h, blocks.attend(q, k, v, mask, blocks.scale_of(layer))), k, v
+        h, (k, v), _ = layer(h, cos, sin, mask, (past_kv,) if past_kv is not None else ())
+        return h, k, v
 
     if checkpoint and torch.is_grad_enabled():
         return torch.utils.checkpoint.checkpoint(run, h, use_reentrant=False)
@@ -404,15 +400,9 @@ def run_suffix(layers: Sequence[nn.Module], rotary: Callable, prefix: Prefix, h:
         mask = torch.cat([prefix.valid[i][:, None, :].expand(-1, h.shape[1], -1), self_mask], dim=2)
 
         def step(h, layer=layer, pk=pk, pv=pv, mask=mask, i=i):
-            q, k, v = blocks.project(layer, h, cos, sin)
-            keys, vals = [pk], [pv]
-            if past_suffix is not None:
-                keys.append(past_suffix[i][0])
-                vals.append(past_suffix[i][1])
-            keys.append(k)
-            vals.append(v)
-            out = blocks.attend(q, torch.cat(keys, dim=2), torch.cat(vals, dim=2), mask, blocks.scale_of(layer))
-            return blocks.finish(layer, h, out), k, v
+            before = ((pk, pv),) if past_suffix is None else ((pk, pv), past_suffix[i])
+            h, _, (k, v) = layer(h, cos, sin, mask, before)  # a blocks.DecoderBlock
+            return h, k, v
 
         if checkpoint and torch.is_grad_enabled():
             h, k, v = torch.utils.checkpoint.checkpoint(step, h, use_reentrant=False)

@@ -8,12 +8,18 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .blocks import as_blocks
+
 
 class VLMBackbone(nn.Module):
     vlm: nn.Module
     # The family's own attention over its prefix (images + text): "bidirectional" or "causal".
     # ``context.py`` applies it wherever a mode keeps the backbone's own rule (see context.BLOCK_RULES).
     native_attention: str
+
+    def _blocks(self) -> None:
+        """Adapters call this once their ``vlm`` exists: the decoder layers become DecoderBlocks."""
+        as_blocks(self.language_model.layers)
 
     @property
     def language_model(self) -> nn.Module:

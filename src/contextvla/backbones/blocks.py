@@ -1,12 +1,18 @@
-"""A Gemma decoder block split at its attention, as pure functions.
+"""A decoder block split at its attention: pure functions, and the module that runs them.
 
 pi0's action expert shares self-attention with the VLM (queries/keys/values of both streams are
 concatenated per layer) and ContextVLA changes which keys each layer sees. Both need a block
 run in three steps -- project (q, k, v), attend with a mask we build, finish (o_proj + MLP) --
-instead of ``layer.forward``. These functions use the Hugging Face layer's own submodules
-(norms, projections, MLP), so weights and numerics are the library's; nothing is stored between
-calls. ``tests/test_backbone.py`` checks that ``finish(attend(project(...)))`` equals the
-library's ``layer.forward`` with the same mask.
+instead of the library's ``layer.forward``. The functions use the Hugging Face layer's own
+submodules (norms, projections, MLP), so weights and numerics are the library's; nothing is
+stored between calls.
+
+:class:`DecoderBlock` holds those submodules under the library layer's names (so parameter
+names, checkpoints and pretrained key maps do not change) and its ``forward`` is the three steps:
+one module call per block, so whatever hooks a module -- an FSDP unit gathering its shards, a
+profiler, peft -- sees every block run. The backbone adapters and the flow head turn their
+decoder layers into DecoderBlocks (:func:`as_blocks`). ``tests/test_backbone.py`` checks the
+block against the library's ``layer.forward`` with the same weights and mask.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ def project(layer: nn.Module, h: torch.Tensor, cos: torch.Tensor, sin: torch.Ten
     shape = (*x.shape[:-1], -1, attn.head_dim)
     q = attn.q_proj(x).view(shape).transpose(1, 2)
     k = attn.k_proj(x).view(shape).transpose(1, 2)
-    v = attn.v_proj(x).view(shape).transpose(1, 2)
+    v = attn.v_proj(x).view(shape).transpose(1, 2).clone()  # its own storage: a block hands v on (FSDP2 warns of views)
     q, k = apply_rotary_pos_emb(q, k, cos, sin)
     return q, k, v
 
@@ -49,3 +55,38 @@ def finish(layer: nn.Module, h: torch.Tensor, attn_out: torch.Tensor) -> torch.T
 
 def scale_of(layer: nn.Module) -> float:
     return float(layer.self_attn.scaling)
+
+
+class DecoderBlock(nn.Module):
+    """A decoder layer whose forward is project / attend / finish (Gemma and Qwen2 layers alike:
+    ``input_layernorm``, ``self_attn`` with q/k/v/o projections, ``post_attention_layernorm``, ``mlp``)."""
+
+    PARTS = ("input_layernorm", "self_attn", "post_attention_layernorm", "mlp")
+
+    def __init__(self, layer: nn.Module):
+        super().__init__()
+        extra = sorted(set(dict(layer.named_children())) - set(self.PARTS)) + [n for n, _ in layer.named_parameters(
+            recurse=False)]
+        if extra:
+            raise ValueError(f"{type(layer).__name__} has parts a DecoderBlock does not run: {extra}")
+        for name in self.PARTS:
+            setattr(self, name, getattr(layer, name))
+
+    def forward(self, h: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, mask: torch.Tensor,
+                before: tuple[tuple[torch.Tensor, torch.Tensor], ...] = ()):
+        """Run the block on ``h`` (B, L, D): its queries attend to the keys / values ``before``
+        (earlier streams, e.g. cached past frames or the prefix of a suffix) and its own, under
+        ``mask`` (B, L, S). Returns (h, (keys, values) attended over, (own keys, own values))."""
+        q, k, v = project(self, h, cos, sin)
+        keys = torch.cat([*(kv[0] for kv in before), k], dim=2) if before else k
+        values = torch.cat([*(kv[1] for kv in before), v], dim=2) if before else v
+        return finish(self, h, attend(q, keys, values, mask, scale_of(self))), (keys, values), (k, v)
+
+
+def as_blocks(layers: nn.ModuleList) -> nn.ModuleList:
+    """Replace each library decoder layer of ``layers`` by a :class:`DecoderBlock` holding its very
+    submodules (in place; parameter names unchanged)."""
+    for i, layer in enumerate(layers):
+        if not isinstance(layer, DecoderBlock):
+            layers[i] = DecoderBlock(layer)
+    return layers

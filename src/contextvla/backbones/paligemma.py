@@ -67,6 +67,7 @@ class PaliGemmaBackbone(VLMBackbone):
         else:
             self.vlm = PaliGemmaForConditionalGeneration(hf_config(cfg, image_size))
         self.vlm.config.text_config.use_bidirectional_attention = False  # we always pass our own masks
+        self._blocks()
 
     def _check_dims(self, image_size: int) -> None:
         got = self.vlm.config

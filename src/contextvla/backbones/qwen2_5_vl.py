@@ -129,6 +129,7 @@ class Qwen25VLBackbone(VLMBackbone):
         self.tokens_per_image = self.grid[0] * self.grid[1]
         self.span = max(self.grid)  # positions one image occupies in the running start
         self.vlm = Qwen2_5_VLForConditionalGeneration(hf_config(cfg))
+        self._blocks()
         self.register_buffer("pixel_mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
         if cfg.pretrained and load_pretrained:

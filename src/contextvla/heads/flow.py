@@ -23,6 +23,7 @@ from transformers import GemmaConfig as HFGemmaConfig
 from transformers import GemmaModel
 
 from ..config import ContextVLAConfig
+from ..backbones.blocks import as_blocks
 from ..context import Prefix, run_suffix
 
 
@@ -52,6 +53,7 @@ class FlowHead(nn.Module):
         w = cfg.expert.hidden_size
         self.expert = GemmaModel(expert_config(cfg))
         self.expert.embed_tokens = None  # the expert embeds nothing: its inputs are projections below
+        as_blocks(self.expert.layers)  # one module call per block (backbones/blocks.py)
         self.state_proj = nn.Linear(cfg.max_state_dim, w)
         self.action_in_proj = nn.Linear(cfg.max_action_dim, w)
         self.action_time_mlp_in = nn.Linear(2 * w, w)

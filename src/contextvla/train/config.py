@@ -157,15 +157,14 @@ class LoggingConfig:
 
 @dataclass
 class DistributedConfig:
-    strategy: str = "ddp"  # ddp | fsdp (FSDP through accelerate; for the pi0-size model)
+    strategy: str = "ddp"  # ddp | fsdp (accelerate's FSDP on GPUs; FSDP2 applied by the trainer on CPU processes)
     find_unused_parameters: bool = True  # the flow head never reads the last backbone block's output
     fsdp_version: int = 1
     fsdp_sharding: str = "FULL_SHARD"  # FULL_SHARD | SHARD_GRAD_OP | HYBRID_SHARD | NO_SHARD
-    # Modules that become FSDP units. context.py runs the Gemma blocks through their submodules
-    # (not layer.forward), so the units must be modules whose forward is called: the SigLIP
-    # layers and the Linear leaves; everything else belongs to the root unit.
+    # Modules that become FSDP units: whole decoder blocks (backbones/blocks.DecoderBlock, one module call
+    # per block, so the unit's hooks fire around it) and the vision layers; everything else is the root unit.
     # Names absent from the model are skipped (the default covers the PaliGemma and Qwen2.5-VL backbones).
-    fsdp_wrap: list[str] = field(default_factory=lambda: ["SiglipEncoderLayer", "Qwen2_5_VLVisionBlock", "Linear"])
+    fsdp_wrap: list[str] = field(default_factory=lambda: ["DecoderBlock", "SiglipEncoderLayer", "Qwen2_5_VLVisionBlock"])
     fsdp_cpu_offload: bool = False
 
 

@@ -129,9 +129,10 @@ class Trainer:
         acc = self.accelerator
         self.rank, self.world_size, self.is_main = acc.process_index, acc.num_processes, acc.is_main_process
         self.fsdp = acc.distributed_type.name == "FSDP"
-        if cfg.distributed.strategy == "fsdp" and not self.fsdp and self.world_size > 1 and self.is_main:
-            warnings.warn(f"distributed.strategy=fsdp, but accelerate runs {acc.distributed_type.name} here "
-                          "(it shards with FSDP on GPUs only); training continues as plain data parallel")
+        # accelerate shards on GPUs only; on CPU processes the trainer applies FSDP2 itself (train/fsdp.py)
+        self.own_fsdp = cfg.distributed.strategy == "fsdp" and not self.fsdp and self.world_size > 1
+        self.fsdp = self.fsdp or self.own_fsdp
+        self.shards: dict[str, Any] | None = None
         try:
             self.per_device_batch = cfg.per_device_batch(self.world_size)
         except ValueError as e:
@@ -235,11 +236,19 @@ class Trainer:
         self.param_counts = count_parameters(policy)
         self.tied = frozenset(ckpt_io.tied_duplicates(policy))
         self.ema = EMA(policy, cfg.ema.decay, cfg.ema.warmup) if cfg.ema.enabled else None
-        optimizer = make_optimizer(policy, cfg)
-        if self.fsdp:
-            acc.state.fsdp_plugin.transformer_cls_names_to_wrap = fsdp_units_present(policy, cfg.distributed.fsdp_wrap)
-        self.model, self.optimizer = acc.prepare(policy, optimizer)
-        self.policy = acc.unwrap_model(self.model)
+        units = fsdp_units_present(policy, cfg.distributed.fsdp_wrap)
+        if self.own_fsdp:
+            from . import fsdp
+
+            self.shards = fsdp.shard(policy, units)  # before the optimizer: it must hold the sharded parameters
+            self.model, self.policy = policy, policy
+            self.optimizer = acc.prepare_optimizer(make_optimizer(policy, cfg))
+        else:
+            optimizer = make_optimizer(policy, cfg)
+            if self.fsdp:
+                acc.state.fsdp_plugin.transformer_cls_names_to_wrap = units
+            self.model, self.optimizer = acc.prepare(policy, optimizer)
+            self.policy = acc.unwrap_model(self.model)
         if self.ema is not None:
             self.ema.shadow = {k: v.to(acc.device) for k, v in self.ema.shadow.items()}
         self.scheduler = make_scheduler(self.optimizer.optimizer, cfg)
@@ -304,7 +313,11 @@ class Trainer:
             self.data_position = self.data_position * saved_global // new_global
         if int(state.get("batch_size", cfg.batch_size)) != cfg.batch_size and self.is_main:
             warnings.warn(f"batch_size changed from {state['batch_size']} to {cfg.batch_size} on resume")
-        if self.fsdp:
+        if self.own_fsdp:
+            from . import fsdp
+
+            fsdp.load_local_optimizer_state(self.optimizer.optimizer, ckpt_io.load_optimizer_shard(ckpt, self.rank))
+        elif self.fsdp:
             self.optimizer.optimizer.load_state_dict(ckpt_io.load_optimizer_shard(ckpt, self.rank))
         else:
             self.optimizer.load_state_dict(state["optimizer"])
@@ -329,6 +342,31 @@ class Trainer:
         np.random.seed(s % (2 ** 32))
         torch.manual_seed(s)
 
+    def _no_sync(self, sync: bool):
+        """Gradient accumulation: no gradient reduction on the micro-batches before the last."""
+        if sync:
+            return nullcontext()
+        if self.own_fsdp:
+            from . import fsdp
+
+            return fsdp.gradient_sync(self.model, False)
+        return self.accelerator.no_sync(self.model)
+
+    def _state_dict(self) -> dict[str, torch.Tensor] | None:
+        """The full model state under FSDP (a collective: every rank calls it), else None."""
+        if self.own_fsdp:
+            from . import fsdp
+
+            return fsdp.full_state_dict(self.model)
+        return self.accelerator.get_state_dict(self.model) if self.fsdp else None
+
+    def _optimizer_shard(self) -> dict[str, Any] | None:
+        if self.own_fsdp:
+            from . import fsdp
+
+            return fsdp.local_optimizer_state(self.optimizer.optimizer)
+        return self.optimizer.state_dict() if self.fsdp else None
+
     def train_step(self, step: int, next_batch: Callable[[], dict[str, Any]]) -> dict[str, float]:
         """Run optimizer step ``step + 1`` (``step`` steps are done) on ``grad_accum_steps`` batches
         from ``next_batch``; returns its metrics. Raises NonFiniteLossError before updating on NaN."""
@@ -344,7 +382,7 @@ class Trainer:
             data_time += time.perf_counter() - t0
             self._seed(step, micro)
             sync = micro == accum - 1 or self.world_size == 1
-            with nullcontext() if sync else acc.no_sync(self.model):
+            with self._no_sync(sync), acc.autocast() if self.own_fsdp else nullcontext():
                 loss, _ = self.model(batch)
                 value = loss.detach().float()
                 bad += (~torch.isfinite(value)).float()
@@ -359,7 +397,8 @@ class Trainer:
                                      f"({int(reduced[1])} micro-batch(es)); training stopped, this step was not "
                                      f"applied or saved (last checkpoint: {self.last_checkpoint or 'none'})")
         max_norm = cfg.grad_clip_norm if cfg.grad_clip_norm is not None else float("inf")
-        grad_norm = float(acc.clip_grad_norm_(self.model.parameters(), max_norm))
+        norm = acc.clip_grad_norm_(self.model.parameters(), max_norm)
+        grad_norm = float(norm.full_tensor() if hasattr(norm, "full_tensor") else norm)  # FSDP2: a DTensor
         if not np.isfinite(grad_norm):
             raise NonFiniteLossError(step + 1, f"the gradient norm is {grad_norm} at step {step + 1} of {cfg.steps}; "
                                      "training stopped, this step was not applied or saved "
@@ -451,6 +490,7 @@ class Trainer:
     def _check_weights(self, step: int) -> None:
         ok = torch.ones((), device=self.accelerator.device)
         for p in self.model.parameters():
+            p = p.to_local() if hasattr(p, "to_local") else p  # FSDP2: this rank's shard
             if p.numel() and not bool(torch.isfinite(p.detach()).all()):
                 ok.zero_()
                 break
@@ -464,7 +504,7 @@ class Trainer:
     def save_checkpoint(self, step: int) -> Path:
         self._check_weights(step)
         acc = self.accelerator
-        model_state = acc.get_state_dict(self.model) if self.fsdp else None  # collective under FSDP
+        model_state = self._state_dict()  # collective under FSDP
         training_state = {
             "step": step, "data_position": self.data_position, "world_size": self.world_size,
             "per_device_batch": self.per_device_batch, "grad_accum_steps": self.cfg.grad_accum_steps,
@@ -480,7 +520,7 @@ class Trainer:
         path = ckpt_io.save_checkpoint(
             self.run_dir, step, policy=self.policy, rank=self.rank, is_main=self.is_main,
             barrier=acc.wait_for_everyone, training_state=training_state, trainer_state=trainer_state,
-            train_config=self.cfg, optimizer_shard=self.optimizer.state_dict() if self.fsdp else None,
+            train_config=self.cfg, optimizer_shard=self._optimizer_shard(),
             ema_state=self.ema.state_dict() if self.ema is not None else None, model_state=model_state,
             drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last, adapter=self.adapter_meta)
         self.last_checkpoint = path
@@ -492,7 +532,7 @@ class Trainer:
         final, tmp = self.run_dir / FINAL_DIR, self.run_dir / f".tmp-{FINAL_DIR}"
         ctx = self.ema.applied(self.policy) if self.ema is not None else nullcontext()
         with ctx:
-            model_state = acc.get_state_dict(self.model) if self.fsdp else None
+            model_state = self._state_dict()
             if self.is_main:
                 shutil.rmtree(tmp, ignore_errors=True)
                 ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied, self.adapter_meta)
@@ -510,7 +550,10 @@ class Trainer:
         d = self.run_dir / "rank_logs"
         d.mkdir(parents=True, exist_ok=True)
         path = d / f"rank{self.rank}.jsonl"
-        return path.open("a" if self.resumed_from is not None else "w")
+        f = path.open("a" if self.resumed_from is not None else "w")
+        if self.shards is not None:  # what this rank holds of the FSDP units' parameters
+            f.write(json.dumps({"fsdp_shards": self.shards}) + "\n")
+        return f
 
     def _ranks_agree(self, step: int) -> bool | None:
         """DDP: all-gather a weights digest and compare (a diverged rank is a bug worth knowing)."""
