@@ -13,8 +13,11 @@ Parts (each writes its JSON as soon as it ends, so a run cut short keeps what it
    median step time and ``torch.cuda.max_memory_allocated`` (one policy per regime in one
    process; rows the memory model predicts beyond the card are skipped, a row that runs out of
    memory is recorded as such), each next to the model's prediction.
-3. ``demo_train.json``: 200 optimizer steps of the ``cpu-demo`` train preset (the quickstart's
+3. ``demo.json``: 200 optimizer steps of the ``cpu-demo`` train preset (the quickstart's
    ~1M-parameter policy, batch 32) through the trainer on CUDA, in-memory synthetic samples.
+4. ``fsdp.json``: the trainer with ``distributed.strategy=fsdp`` through accelerate (FSDP1 and
+   FSDP2) on the ``tiny`` policy, one process under torchrun: the units wrapped, 5 steps, the loss
+   (the dry run: two CPU processes, the trainer's own FSDP2).
 
 ``summary.json`` lists the parts, their wall times and any error.
 """
@@ -32,6 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 REGIMES = ["full-ft", "lora", "lora-frozen-vision", "expert-only"]
+WORK = Path(os.environ.get("GPU_CHECK_WORK", "/tmp/contextvla-gpu-check"))  # scratch (run dirs); OUT gets JSON only
 
 
 def plan(dry: bool) -> dict:
@@ -39,27 +43,33 @@ def plan(dry: bool) -> dict:
         return {"device": "cpu", "preset": "tiny", "frames": 4,
                 "latency": dict(reps=1, warmup=0, phase_reps=1),
                 "train": dict(batch=[2], steps=1, warmup=0, max_predicted_gb=None, rows=["full", "contextvla-n2"]),
-                "demo": dict(steps=3, overrides=["batch_size=4", "device=cpu"])}
+                "demo": dict(steps=3, overrides=["batch_size=4", "device=cpu"]), "fsdp": dict(procs=2, device="cpu")}
     return {"device": "cuda", "preset": "pi0", "frames": 8,
             "latency": dict(reps=20, warmup=3, phase_reps=5),
             "train": dict(batch=[1, 4], steps=3, warmup=2, max_predicted_gb=70.0,
                           rows=["single", "full", "contextvla-n2"]),
-            "demo": dict(steps=200, overrides=["device=cuda", "precision=auto"])}
+            "demo": dict(steps=200, overrides=["device=cuda", "precision=auto"]), "fsdp": dict(procs=1, device="cuda")}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--dry", action="store_true", help="tiny dimensions on the CPU (seconds)")
-    p.add_argument("--only", default="latency,train,demo", help="comma-separated parts (default all)")
+    p.add_argument("--only", default="latency,train,demo,fsdp", help="comma-separated parts (default all)")
+    p.add_argument("--fsdp-worker", type=int, default=None, help=argparse.SUPPRESS)  # internal: one torchrun rank
     args = p.parse_args(argv)
     import torch
+
+    if args.fsdp_worker is not None:
+        WORK.mkdir(parents=True, exist_ok=True)
+        return fsdp_worker(args)
 
     cfg = plan(args.dry)
     if cfg["device"] == "cuda" and not torch.cuda.is_available():
         print("gpu_check: CUDA is not available (use --dry for the CPU check)", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
+    WORK.mkdir(parents=True, exist_ok=True)
     summary: dict = {"dry": args.dry, "plan": cfg, "torch": torch.__version__, "parts": {}, "started": time.time()}
     if cfg["device"] == "cuda":
         summary["gpu"] = torch.cuda.get_device_name(0)
@@ -107,13 +117,46 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res, indent=2), flush=True)
         return res
 
+    def fsdp():
+        import subprocess
+
+        out = {}
+        for version in (1, 2):
+            cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+                   str(cfg["fsdp"]["procs"]), __file__, "--out", str(args.out), "--fsdp-worker", str(version)]
+            cmd += ["--dry"] if args.dry else []
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+            if proc.returncode:
+                raise RuntimeError(f"FSDP{version} run failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+            out[f"fsdp{version}"] = json.loads((WORK / f"fsdp{version}.json").read_text())
+        print(json.dumps(out, indent=2), flush=True)
+        return out
+
     part("latency", latency)
     part("train", train)
     part("demo", demo)
+    part("fsdp", fsdp)
     summary["seconds"] = time.time() - summary["started"]
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"gpu_check: {summary['seconds']:.0f} s; wrote {args.out}", flush=True)
     return 0 if all(p["ok"] for p in summary["parts"].values()) else 1
+
+
+def fsdp_worker(args: argparse.Namespace) -> int:
+    """One rank of the FSDP check: 5 trainer steps of the tiny policy with strategy=fsdp."""
+    import torch
+
+    from contextvla.train.bench import train_in_memory
+
+    version = args.fsdp_worker
+    device = plan(args.dry)["fsdp"]["device"]
+    res = train_in_memory({"preset": "tiny"}, overrides=[f"device={device}", "distributed.strategy=fsdp",
+                                                         f"distributed.fsdp_version={version}", "batch_size=4"],
+                          steps=5, samples=32, output_dir=WORK / f"fsdp{version}-run")  # one directory, every rank
+    if int(os.environ.get("RANK", "0")) == 0:
+        res["fsdp_version"] = version
+        (WORK / f"fsdp{version}.json").write_text(json.dumps(res, indent=2) + "\n")
+    return 0
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ def test_gpu_check_dry_run(tmp_path):
                           text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["dry"] and set(summary["parts"]) == {"latency", "train", "demo"}
+    assert summary["dry"] and set(summary["parts"]) == {"latency", "train", "demo", "fsdp"}
     assert all(p["ok"] for p in summary["parts"].values()), summary["parts"]
     lat = json.loads((tmp_path / "latency.json").read_text())
     assert set(lat["heads"]["flow"]["rows"]) == {"single", "full", "contextvla", "contextvla+cache"}
@@ -31,6 +31,10 @@ def test_gpu_check_dry_run(tmp_path):
         assert row["median_ms"] > 0 and row["model_peak_mb"] > 0 and row["trainable"] > 0, name
     demo = json.loads((tmp_path / "demo.json").read_text())
     assert demo["steps"] == 3 and demo["policy_preset"] == "demo" and demo["last_loss"] == demo["last_loss"]
+    fsdp = json.loads((tmp_path / "fsdp.json").read_text())
+    for version in (1, 2):  # on CPU processes both run as the trainer's own FSDP2: 8 blocks + 2 SigLIP layers + root
+        run = fsdp[f"fsdp{version}"]
+        assert run["steps"] == 5 and run["world_size"] == 2 and run["fsdp_units"] == 11, run
 
 
 def test_gpu_check_refuses_without_cuda(tmp_path):

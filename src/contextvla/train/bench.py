@@ -148,15 +148,18 @@ class SyntheticWindows(torch.utils.data.Dataset):
                                                    ("action", self.cfg.action_dim))}
 
 
-def train_in_memory(config: Any, *, overrides: Any = (), steps: int = 200, samples: int = 256) -> dict[str, Any]:
-    """``steps`` optimizer steps of the trainer on :class:`SyntheticWindows` (no checkpoint, no
-    final policy): steps/s, the loss at the start and the end, the device and its peak memory."""
+def train_in_memory(config: Any, *, overrides: Any = (), steps: int = 200, samples: int = 256,
+                    output_dir: str | Path | None = None) -> dict[str, Any]:
+    """``steps`` optimizer steps of the trainer on :class:`SyntheticWindows` (no periodic checkpoint,
+    no final policy): steps/s, the loss at the start and the end, the device and its peak memory.
+    ``output_dir``: the run directory (every process of a distributed run must get the same one);
+    default a temporary directory (one process)."""
     from .loop import Trainer
 
     cfg = _as_config(config, overrides)
     with tempfile.TemporaryDirectory(prefix="contextvla-train-steps-") as tmp:
         cfg = dataclasses.replace(
-            cfg, steps=steps, output_dir=str(Path(tmp) / "run"), overwrite=True,
+            cfg, steps=steps, output_dir=str(output_dir or Path(tmp) / "run"), overwrite=True,
             checkpoint=dataclasses.replace(cfg.checkpoint, every=0, save_final=False),
             logging=dataclasses.replace(cfg.logging, tensorboard=False, wandb=False, progress_bar=False,
                                         loss_curve=False, every=max(1, steps // 10)),
@@ -175,7 +178,11 @@ def train_in_memory(config: Any, *, overrides: Any = (), steps: int = 200, sampl
            "first_loss": records[0]["loss"] if records else None, "last_loss": result.loss,
            "device": str(trainer.accelerator.device), "precision": trainer.precision,
            "batch_size": cfg.batch_size, "policy_preset": trainer.policy_config.preset,
-           "parameters": trainer.param_counts}
+           "parameters": trainer.param_counts, "distributed": trainer.accelerator.distributed_type.name,
+           "world_size": trainer.world_size,
+           # FSDP units: FSDP1 wrappers, or FSDP2's classes (FSDPDecoderBlock, ...; the root included)
+           "fsdp_units": sum(type(m).__name__ == "FullyShardedDataParallel" or type(m).__name__.startswith("FSDP")
+                             for m in trainer.model.modules())}
     if on_cuda:
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
     return out
