@@ -192,8 +192,8 @@ class TrainConfig:
     freeze: FreezeConfig = field(default_factory=FreezeConfig)
     train_expert_only: bool = False  # LeRobot's name: freeze the whole VLM (= freeze.backbone), train the head
     lora: LoRAConfig = field(default_factory=LoRAConfig)
-    # Storage dtype of frozen weights: auto = bfloat16 under bf16 precision (float32 kept for patch /
-    # position embeddings and norms, openpi's rule), else float32. Trainable weights stay float32.
+    # Storage dtype of frozen weights: auto = bfloat16 under bf16 precision (normalization layers stay
+    # float32), else float32. Trainable weights stay float32 (adapters.cast_for_training).
     frozen_dtype: str = "auto"
     ema: EMAConfig = field(default_factory=EMAConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
