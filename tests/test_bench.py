@@ -143,3 +143,54 @@ def test_flops_are_counted_on_the_meta_device(tmp_path, capsys):
     assert [r["frames"] for r in sweep] == [2, 4]
     assert sweep[0]["calls"]["mem"]["flops"] < sweep[1]["calls"]["mem"]["flops"]
     assert (tmp_path / "sweep.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_train_bench_regimes_checkpointing_and_the_memory_model():
+    """Rows = regimes x modes x checkpointing, prepared as the trainer prepares them; each row carries the
+    memory model's prediction, which matches the bytes autograd saved (uncheckpointed rows)."""
+    pytest.importorskip("peft")
+    res = train_step.run_train("tiny", frames=2, batch=[1, 2], steps=1, warmup=0, compress_layers=[2],
+                               regimes=["lora", "expert-only"], checkpointing=[False, True], isolate=False,
+                               count_saved=True, dtype="bfloat16", rows=["lora/full", "lora/contextvla-n2",
+                                                                         "lora/contextvla-n2+ckpt", "expert-only/full/b2"],
+                               log=None)
+    assert set(res["rows"]) == {"lora/full/b1", "lora/full/b2", "lora/contextvla-n2/b1", "lora/contextvla-n2/b2",
+                                "lora/contextvla-n2+ckpt/b1", "lora/contextvla-n2+ckpt/b2", "expert-only/full/b2"}
+    lora, eo = res["rows"]["lora/full/b2"], res["rows"]["expert-only/full/b2"]
+    assert lora["regime"] == "lora" and not lora["checkpointing"] and lora["batch"] == 2
+    assert lora["trainable"] < lora["params"] and eo["trainable"] < lora["trainable"] + 10 ** 6
+    for name, row in res["rows"].items():
+        assert row["model_peak_mb"] > row["model_weights_mb"] > 0, name
+        if not row["checkpointing"]:
+            assert row["saved_in_forward_mb"] == pytest.approx(row["model_saved_in_forward_mb"], rel=0.05), name
+    assert res["rows"]["lora/contextvla-n2+ckpt/b1"]["saved_in_forward_mb"] < res["rows"]["lora/contextvla-n2/b1"][
+        "saved_in_forward_mb"]
+    assert "lora/contextvla-n2/b1" in res["ratios"] and "lora/contextvla-n2/b1: n2_speedup_vs_full >= 3" in res["targets"]
+    assert "lora" in train_step.format_table(res)
+    skipped = train_step.run_train("tiny", frames=2, batch=1, steps=1, warmup=0, regimes=["lora"], rows=["lora/full"],
+                                   dtype="bfloat16", max_predicted_gb=1e-6, log=None)
+    assert not skipped["rows"] and "predicts" in skipped["skipped"]["lora/full"]
+    with pytest.raises(ValueError, match="regime"):
+        train_step.run_train("tiny", regimes=["qlora"], log=None)
+
+
+def test_bench_memory_table_comparison_and_plot(tmp_path):
+    pytest.importorskip("peft")
+    measured = tmp_path / "m.json"
+    res = train_step.run_train("tiny", frames=4, batch=1, steps=1, warmup=0, compress_layers=[2], regimes=["lora"],
+                               checkpointing=[False], rows=["full", "contextvla-n2"], isolate=False, count_saved=True,
+                               dtype="bfloat16", log=None)
+    train_step.write_outputs(res, measured)
+    out = tmp_path / "mem.json"
+    assert main(["bench", "memory", "--preset", "tiny", "--frames", "4", "--measured", str(measured),
+                 "--out", str(out)]) == 0
+    mem = json.loads(out.read_text())
+    regimes = {r["regime"] for r in mem["gpu_table"]}
+    assert regimes == {"full-ft", "lora", "lora-frozen-vision", "expert-only"}
+    row = next(r for r in mem["gpu_table"] if r["regime"] == "lora" and r["mode"] == "full" and r["checkpointing"])
+    assert row["peak_gb_b4"] > row["peak_gb_b1"] > row["weights_gb"] and row["max_batch_within_budget"] > 4
+    assert {m["row"] for m in mem["measured"]} == {"lora/full", "lora/contextvla-n2"}
+    assert all(0.95 < m["saved_ratio"] < 1.05 for m in mem["measured"])
+    curves = mem["history"]["gpu_bf16_batch1_activations_gb"]["lora"]
+    assert curves["full"][0] == curves["contextvla"][0] and curves["full"][-1] > curves["contextvla"][-1]
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"

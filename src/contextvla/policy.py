@@ -267,10 +267,18 @@ class ContextVLAPolicy(nn.Module):
     # persistence
     # ------------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
+        if any(".lora_A." in n for n, _ in self.named_parameters()):
+            raise ValueError("this policy carries LoRA adapters: save them with contextvla.adapters.save_adapter_dir "
+                             "(what the trainer writes) or fold them in first with contextvla.adapters.merge_lora")
+        d = self.save_metadata(directory)
+        save_model(self, str(d / WEIGHTS_NAME))
+        return d
+
+    def save_metadata(self, directory: str | Path) -> Path:
+        """Everything of a policy directory but the weights: config, normalization stats, head assets."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.config.to_json(d / CONFIG_NAME)
-        save_model(self, str(d / WEIGHTS_NAME))
         if hasattr(self.head, "save_assets"):  # e.g. the FAST tokenizer
             self.head.save_assets(d)
         if self.normalizer.stats:
@@ -295,6 +303,12 @@ class ContextVLAPolicy(nn.Module):
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
                         **overrides: Any) -> "ContextVLAPolicy":
         d = Path(directory)
+        from .adapters import is_adapter_dir
+
+        if is_adapter_dir(d):  # a LoRA checkpoint: its base rebuilt and checked, the adapters added (needs peft)
+            from .adapters import load_adapter_dir
+
+            return load_adapter_dir(d, map_location=map_location, **overrides)
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (d / name).is_file():
                 raise FileNotFoundError(f"{d / name} not found: not a contextvla checkpoint directory")
@@ -306,8 +320,9 @@ class ContextVLAPolicy(nn.Module):
             config = config.replace(**overrides)
         stats = json.loads((d / STATS_NAME).read_text()) if (d / STATS_NAME).is_file() else None
         policy = cls(config, stats, load_backbone_weights=False)
-        from .pretrained import cast_like_file
+        from .pretrained import cast_like_file, uniform_stack_dtypes
 
         cast_like_file(policy, d / WEIGHTS_NAME)  # a bf16 checkpoint stays bf16
         load_model(policy, str(d / WEIGHTS_NAME), strict=True, device=str(map_location))
+        uniform_stack_dtypes(policy)  # a stack mixing bf16 (frozen) and fp32 (trained) matrices runs in fp32
         return policy.to(map_location)

@@ -7,6 +7,7 @@ Examples::
     contextvla bench train --preset cpu-small --batch 8 --out outputs/bench/train.json
     contextvla bench data --workers 2 --out outputs/bench/data.json
     contextvla bench flops --preset pi0 --frames 8 --out outputs/bench/flops-pi0.json   # counted, no weights
+    contextvla bench memory --preset pi0 --measured outputs/finetune-memory/*.json --out outputs/bench/memory.json
 """
 
 from __future__ import annotations
@@ -53,19 +54,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         description="Median step time (forward + backward + AdamW) and peak memory (one "
                                     "subprocess per configuration).")
     _common(tr, "outputs/bench/train.json")
-    tr.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
+    tr.add_argument("--batch", default="8", help="batch size, or several comma-separated (default 8)")
     tr.add_argument("--steps", type=int, default=10, help="timed steps per configuration (default 10)")
     tr.add_argument("--warmup", type=int, default=2, help="untimed steps first (default 2)")
     tr.add_argument("--head", default="flow", help="action head (default flow)")
     tr.add_argument("--compress-layers", default="1,2,4", help="n values for contextvla (default 1,2,4)")
     tr.add_argument("--rows", default=None, help="only these rows (comma-separated names, e.g. full,contextvla-n2,mem)")
-    tr.add_argument("--timing", choices=["interleaved", "isolated"], default=None,
+    tr.add_argument("--timing", choices=["interleaved", "isolated", "sweep"], default=None,
                     help="interleaved: all configurations round-robin in this process (default on CPU); isolated: "
-                         "each in its own subprocess (default on CUDA)")
+                         "each in its own subprocess (default on CUDA and with --regimes); sweep: every row in this "
+                         "process, one policy per regime (fast on a GPU; CPU RSS is then not per row)")
     tr.add_argument("--memory-steps", type=int, default=2, help="steps of the per-configuration memory run when "
                     "timing is interleaved (default 2)")
     tr.add_argument("--in-process", action="store_true",
                     help="measure memory in this process too (faster; peak memory is then approximate)")
+    tr.add_argument("--regimes", default=None,
+                    help="comma-separated fine-tuning regimes crossed with the rows: full-ft, lora, lora-frozen-vision, "
+                         "expert-only (prepared as `contextvla train` prepares them; default: a full fine-tune)")
+    tr.add_argument("--checkpointing", default="off", help="gradient checkpointing: off, on, or off,on (default off)")
+    tr.add_argument("--count-saved", action="store_true",
+                    help="also count the bytes autograd saves in the last step's forward (checks the memory model)")
+    tr.add_argument("--max-predicted-gb", type=float, default=None,
+                    help="skip rows the analytic memory model predicts above this peak (shared machines)")
+
+    me = sub.add_parser("memory", help="fine-tuning memory: the GPU table from the analytic model, the model against "
+                                       "measured `bench train` rows, peak memory vs history length",
+                        description="Analytic fine-tuning memory (bench/memory_model.py) for regimes x modes x "
+                                    "checkpointing, checked against measured `bench train` JSON files.")
+    me.add_argument("--preset", default="pi0", help="policy preset (default pi0)")
+    me.add_argument("--frames", type=int, default=8, help="frames of the multi-frame rows (default 8)")
+    me.add_argument("--views", type=int, default=2, help="camera views (default 2)")
+    me.add_argument("--budget-gb", type=float, default=22.0, help="GPU memory budget for the largest batch (default 22)")
+    me.add_argument("--measured", nargs="*", default=[], help="`bench train` JSON files to compare with the model")
+    me.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override (as for bench latency)")
+    me.add_argument("--out", default="outputs/bench/memory.json", help="JSON output (PNG next to it)")
 
     fl = sub.add_parser("flops", help="FLOPs and held bytes of a call and a train step, counted on the meta device "
                                       "(any dims, pi0 included; no weights, no arithmetic)",
@@ -131,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
             return _train(args)
         if cmd == "flops":
             return _flops(args)
+        if cmd == "memory":
+            return _memory(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -155,12 +180,18 @@ def _latency(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from . import train_step
 
+    ckpt = {"off": False, "on": True}
+    bad = [c for c in _csv(args.checkpointing) if c not in ckpt]
+    if bad:
+        raise ValueError(f"--checkpointing {args.checkpointing!r}: use off, on or off,on")
     result = train_step.run_train(
-        args.preset, frames=args.frames, views=args.views, batch=args.batch, steps=args.steps, warmup=args.warmup,
-        threads=args.threads or None, device=args.device, dtype=args.dtype, head=args.head,
+        args.preset, frames=args.frames, views=args.views, batch=[int(b) for b in _csv(args.batch)], steps=args.steps,
+        warmup=args.warmup, threads=args.threads or None, device=args.device, dtype=args.dtype, head=args.head,
         compress_layers=[int(n) for n in _csv(args.compress_layers)],
-        rows=_csv(args.rows) if args.rows else None, timing=args.timing, isolate=not args.in_process,
-        memory_steps=args.memory_steps, seed=args.seed, overrides=parse_overrides(args.overrides))
+        rows=_csv(args.rows) if args.rows else None, regimes=_csv(args.regimes) if args.regimes else None,
+        checkpointing=[ckpt[c] for c in _csv(args.checkpointing)], timing=args.timing, isolate=not args.in_process,
+        memory_steps=args.memory_steps, count_saved=args.count_saved, max_predicted_gb=args.max_predicted_gb,
+        seed=args.seed, overrides=parse_overrides(args.overrides))
     print(train_step.format_table(result))
     out, png = train_step.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
@@ -179,6 +210,17 @@ def _flops(args: argparse.Namespace) -> int:
     out, png = flops.write_outputs(results[0] if len(results) == 1 else {"benchmark": "flops", "sweep": results},
                                    args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def _memory(args: argparse.Namespace) -> int:
+    from . import memory_report
+
+    result = memory_report.run_memory(args.preset, measured=args.measured, frames=args.frames, views=args.views,
+                                      budget_gb=args.budget_gb, overrides=parse_overrides(args.overrides))
+    print(memory_report.format_table(result))
+    out, png = memory_report.write_outputs(result, args.out)
+    print(f"wrote {out} and {png}")
     return 0
 
 

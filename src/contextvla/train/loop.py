@@ -50,6 +50,8 @@ from .setup import (
     build_dataset,
     count_parameters,
     fsdp_units_present,
+    prepare_for_training,
+    resolve_frozen_dtype,
     lacking_stats,
     make_accelerator,
     make_optimizer,
@@ -60,6 +62,7 @@ from .setup import (
 )
 
 FINAL_DIR = "final"
+BASE_DIR = "base"  # LoRA runs without an external base: the frozen weights the adapters refer to
 
 
 @dataclass
@@ -126,9 +129,10 @@ class Trainer:
         acc = self.accelerator
         self.rank, self.world_size, self.is_main = acc.process_index, acc.num_processes, acc.is_main_process
         self.fsdp = acc.distributed_type.name == "FSDP"
-        if cfg.distributed.strategy == "fsdp" and not self.fsdp and self.world_size > 1 and self.is_main:
-            warnings.warn(f"distributed.strategy=fsdp, but accelerate runs {acc.distributed_type.name} here "
-                          "(it shards with FSDP on GPUs only); training continues as plain data parallel")
+        # accelerate shards on GPUs only; on CPU processes the trainer applies FSDP2 itself (train/fsdp.py)
+        self.own_fsdp = cfg.distributed.strategy == "fsdp" and not self.fsdp and self.world_size > 1
+        self.fsdp = self.fsdp or self.own_fsdp
+        self.shards: dict[str, Any] | None = None
         try:
             self.per_device_batch = cfg.per_device_batch(self.world_size)
         except ValueError as e:
@@ -142,7 +146,7 @@ class Trainer:
                              "overwrite=true to start it over, or choose another output_dir")
         if self.is_main:
             if resume_from is None and cfg.overwrite:
-                for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, "tensorboard", "rank_logs"):
+                for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, BASE_DIR, "tensorboard", "rank_logs"):
                     shutil.rmtree(self.run_dir / sub, ignore_errors=True)
             self.run_dir.mkdir(parents=True, exist_ok=True)
             ckpt_io.clean_stale(self.run_dir)
@@ -158,7 +162,8 @@ class Trainer:
 
             self.policy_config = ContextVLAConfig.from_json(resume_from / "config.json")  # what the run trained
         elif cfg.init_from and pretrained_spec(cfg.init_from) is not None:
-            pretrained = load_pretrained_spec(cfg.init_from, cfg)
+            low = resolve_frozen_dtype(cfg.frozen_dtype, self.precision) == "bfloat16"
+            pretrained = load_pretrained_spec(cfg.init_from, cfg, dtype=None if low else "float32")  # cast below
             taken = pretrained_features(pretrained.config, meta, cfg) if meta is not None else {}
             self.policy_config = pretrained.config.replace(**taken) if taken else pretrained.config
         else:
@@ -194,11 +199,15 @@ class Trainer:
             raise TrainError(str(e)) from e
 
         # --- the policy ------------------------------------------------------------------------
+        from .. import adapters
         from ..policy import ContextVLAPolicy
 
         torch.manual_seed(mix_seed(cfg.seed, 0x1417))  # same initialization on every rank
+        lora_resume = resume_from is not None and adapters.is_adapter_dir(resume_from)
         try:
-            if pretrained is not None:
+            if lora_resume:  # the base rebuilt from its reference and checked, the trained tensors loaded
+                policy = self._load_lora_checkpoint(resume_from)
+            elif pretrained is not None:
                 policy = pretrained
                 policy.config = self.policy_config  # the same config plus the dataset's conventions (metadata)
                 if stats:
@@ -206,32 +215,40 @@ class Trainer:
             else:
                 policy = ContextVLAPolicy(self.policy_config, stats,
                                           load_backbone_weights=not (cfg.init_from or resume_from))
-        except ValueError as e:
+        except (ValueError, OSError) as e:
             raise TrainError(f"cannot build the policy: {e}") from e
         if cfg.init_from and resume_from is None and pretrained is None:
             try:
                 ckpt_io.load_weights(policy, Path(cfg.init_from))
             except (OSError, RuntimeError) as e:
                 raise TrainError(f"init_from={cfg.init_from!r}: cannot load its weights into this policy: {e}") from e
-        if resume_from is not None:
+        if resume_from is not None and not lora_resume:
+            if cfg.lora.enabled:
+                raise TrainError(f"lora.enabled, but {resume_from} is a full checkpoint (no adapter_config.json): "
+                                 "it was trained without LoRA")
             ckpt_io.load_weights(policy, resume_from)
-        policy.gradient_checkpointing = bool(cfg.gradient_checkpointing)  # the head's suffix layers
-        vlm = getattr(policy.backbone, "vlm", None)
-        if cfg.gradient_checkpointing and vlm is not None:
-            # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
-            if hasattr(vlm, "activation_checkpointing_enable"):  # transformers >= 5.x
-                vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
-            elif hasattr(vlm, "gradient_checkpointing_enable"):
-                vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
-        self.frozen = apply_freeze(policy, cfg)
+        prepared = prepare_for_training(policy, cfg, self.precision)
+        self.frozen, self.lora_params = prepared["frozen"], prepared["lora"]
+        self.adapter_meta = None
+        if cfg.lora.enabled:
+            self.adapter_meta = (adapters.read_meta(resume_from) if lora_resume
+                                 else self._new_adapter_meta(policy, prepared["frozen_dtype"]))
         self.param_counts = count_parameters(policy)
         self.tied = frozenset(ckpt_io.tied_duplicates(policy))
         self.ema = EMA(policy, cfg.ema.decay, cfg.ema.warmup) if cfg.ema.enabled else None
-        optimizer = make_optimizer(policy, cfg)
-        if self.fsdp:
-            acc.state.fsdp_plugin.transformer_cls_names_to_wrap = fsdp_units_present(policy, cfg.distributed.fsdp_wrap)
-        self.model, self.optimizer = acc.prepare(policy, optimizer)
-        self.policy = acc.unwrap_model(self.model)
+        units = fsdp_units_present(policy, cfg.distributed.fsdp_wrap)
+        if self.own_fsdp:
+            from . import fsdp
+
+            self.shards = fsdp.shard(policy, units)  # before the optimizer: it must hold the sharded parameters
+            self.model, self.policy = policy, policy
+            self.optimizer = acc.prepare_optimizer(make_optimizer(policy, cfg))
+        else:
+            optimizer = make_optimizer(policy, cfg)
+            if self.fsdp:
+                acc.state.fsdp_plugin.transformer_cls_names_to_wrap = units
+            self.model, self.optimizer = acc.prepare(policy, optimizer)
+            self.policy = acc.unwrap_model(self.model)
         if self.ema is not None:
             self.ema.shadow = {k: v.to(acc.device) for k, v in self.ema.shadow.items()}
         self.scheduler = make_scheduler(self.optimizer.optimizer, cfg)
@@ -241,6 +258,46 @@ class Trainer:
         self.resumed_from = resume_from
         self._ready = True
         return self
+
+    # ------------------------------------------------------------------------------------------
+    # LoRA: adapter checkpoints refer to a base; a run without an external one keeps its own
+    # ------------------------------------------------------------------------------------------
+    def _load_lora_checkpoint(self, ckpt: Path):
+        from .. import adapters
+
+        if not self.cfg.lora.enabled:
+            raise TrainError(f"{ckpt} is a LoRA adapter checkpoint but lora.enabled is false in this config")
+        saved = adapters.read_meta(ckpt)["lora"]
+        if saved != self.cfg.lora.parts():
+            raise TrainError(f"lora settings {self.cfg.lora.parts()} differ from those {ckpt} was trained with {saved}")
+        policy = adapters.load_adapter_dir(ckpt, for_training=True)
+        policy.config = self.policy_config
+        return policy
+
+    def _new_adapter_meta(self, policy, frozen_dtype: str) -> dict[str, Any]:
+        """The base reference of a fresh LoRA run: the released pi0 checkpoint or contextvla
+        directory it starts from, else ``<run>/base`` (written now: random or PaliGemma-only starts
+        cannot be rebuilt from a name); with the digest of the frozen weights."""
+        from .. import adapters
+
+        cfg = self.cfg
+        spec = pretrained_spec(cfg.init_from) if cfg.init_from else None
+        if spec is not None and spec[0] == "pi0":
+            base = {"kind": "pi0", "source": spec[1]}
+        elif cfg.init_from and spec is None:
+            base = {"kind": "dir", "source": str(Path(cfg.init_from).resolve())}
+        else:
+            base = {"kind": "dir", "source": str((self.run_dir / BASE_DIR).resolve())}
+            if self.is_main:
+                tmp = self.run_dir / f".tmp-{BASE_DIR}"
+                shutil.rmtree(tmp, ignore_errors=True)
+                adapters.save_base_dir(policy, tmp)
+                shutil.rmtree(self.run_dir / BASE_DIR, ignore_errors=True)
+                os.rename(tmp, self.run_dir / BASE_DIR)
+            self.accelerator.wait_for_everyone()
+        trained = {n for n, p in policy.named_parameters() if p.requires_grad}
+        base["digest"] = adapters.base_digest(policy, trained)
+        return adapters.adapter_meta(cfg.lora.parts(), base, frozen_dtype)
 
     def _restore(self, ckpt: Path) -> None:
         cfg = self.cfg
@@ -256,7 +313,11 @@ class Trainer:
             self.data_position = self.data_position * saved_global // new_global
         if int(state.get("batch_size", cfg.batch_size)) != cfg.batch_size and self.is_main:
             warnings.warn(f"batch_size changed from {state['batch_size']} to {cfg.batch_size} on resume")
-        if self.fsdp:
+        if self.own_fsdp:
+            from . import fsdp
+
+            fsdp.load_local_optimizer_state(self.optimizer.optimizer, ckpt_io.load_optimizer_shard(ckpt, self.rank))
+        elif self.fsdp:
             self.optimizer.optimizer.load_state_dict(ckpt_io.load_optimizer_shard(ckpt, self.rank))
         else:
             self.optimizer.load_state_dict(state["optimizer"])
@@ -281,6 +342,31 @@ class Trainer:
         np.random.seed(s % (2 ** 32))
         torch.manual_seed(s)
 
+    def _no_sync(self, sync: bool):
+        """Gradient accumulation: no gradient reduction on the micro-batches before the last."""
+        if sync:
+            return nullcontext()
+        if self.own_fsdp:
+            from . import fsdp
+
+            return fsdp.gradient_sync(self.model, False)
+        return self.accelerator.no_sync(self.model)
+
+    def _state_dict(self) -> dict[str, torch.Tensor] | None:
+        """The full model state under FSDP (a collective: every rank calls it), else None."""
+        if self.own_fsdp:
+            from . import fsdp
+
+            return fsdp.full_state_dict(self.model)
+        return self.accelerator.get_state_dict(self.model) if self.fsdp else None
+
+    def _optimizer_shard(self) -> dict[str, Any] | None:
+        if self.own_fsdp:
+            from . import fsdp
+
+            return fsdp.local_optimizer_state(self.optimizer.optimizer)
+        return self.optimizer.state_dict() if self.fsdp else None
+
     def train_step(self, step: int, next_batch: Callable[[], dict[str, Any]]) -> dict[str, float]:
         """Run optimizer step ``step + 1`` (``step`` steps are done) on ``grad_accum_steps`` batches
         from ``next_batch``; returns its metrics. Raises NonFiniteLossError before updating on NaN."""
@@ -296,7 +382,7 @@ class Trainer:
             data_time += time.perf_counter() - t0
             self._seed(step, micro)
             sync = micro == accum - 1 or self.world_size == 1
-            with nullcontext() if sync else acc.no_sync(self.model):
+            with self._no_sync(sync), acc.autocast() if self.own_fsdp else nullcontext():
                 loss, _ = self.model(batch)
                 value = loss.detach().float()
                 bad += (~torch.isfinite(value)).float()
@@ -311,7 +397,8 @@ class Trainer:
                                      f"({int(reduced[1])} micro-batch(es)); training stopped, this step was not "
                                      f"applied or saved (last checkpoint: {self.last_checkpoint or 'none'})")
         max_norm = cfg.grad_clip_norm if cfg.grad_clip_norm is not None else float("inf")
-        grad_norm = float(acc.clip_grad_norm_(self.model.parameters(), max_norm))
+        norm = acc.clip_grad_norm_(self.model.parameters(), max_norm)
+        grad_norm = float(norm.full_tensor() if hasattr(norm, "full_tensor") else norm)  # FSDP2: a DTensor
         if not np.isfinite(grad_norm):
             raise NonFiniteLossError(step + 1, f"the gradient norm is {grad_norm} at step {step + 1} of {cfg.steps}; "
                                      "training stopped, this step was not applied or saved "
@@ -403,6 +490,7 @@ class Trainer:
     def _check_weights(self, step: int) -> None:
         ok = torch.ones((), device=self.accelerator.device)
         for p in self.model.parameters():
+            p = p.to_local() if hasattr(p, "to_local") else p  # FSDP2: this rank's shard
             if p.numel() and not bool(torch.isfinite(p.detach()).all()):
                 ok.zero_()
                 break
@@ -416,7 +504,7 @@ class Trainer:
     def save_checkpoint(self, step: int) -> Path:
         self._check_weights(step)
         acc = self.accelerator
-        model_state = acc.get_state_dict(self.model) if self.fsdp else None  # collective under FSDP
+        model_state = self._state_dict()  # collective under FSDP
         training_state = {
             "step": step, "data_position": self.data_position, "world_size": self.world_size,
             "per_device_batch": self.per_device_batch, "grad_accum_steps": self.cfg.grad_accum_steps,
@@ -432,9 +520,9 @@ class Trainer:
         path = ckpt_io.save_checkpoint(
             self.run_dir, step, policy=self.policy, rank=self.rank, is_main=self.is_main,
             barrier=acc.wait_for_everyone, training_state=training_state, trainer_state=trainer_state,
-            train_config=self.cfg, optimizer_shard=self.optimizer.state_dict() if self.fsdp else None,
+            train_config=self.cfg, optimizer_shard=self._optimizer_shard(),
             ema_state=self.ema.state_dict() if self.ema is not None else None, model_state=model_state,
-            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last)
+            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last, adapter=self.adapter_meta)
         self.last_checkpoint = path
         return path
 
@@ -444,10 +532,10 @@ class Trainer:
         final, tmp = self.run_dir / FINAL_DIR, self.run_dir / f".tmp-{FINAL_DIR}"
         ctx = self.ema.applied(self.policy) if self.ema is not None else nullcontext()
         with ctx:
-            model_state = acc.get_state_dict(self.model) if self.fsdp else None
+            model_state = self._state_dict()
             if self.is_main:
                 shutil.rmtree(tmp, ignore_errors=True)
-                ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied)
+                ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied, self.adapter_meta)
                 self.cfg.save(tmp / ckpt_io.CONFIG_NAME)
                 if final.exists():
                     shutil.rmtree(final)
@@ -462,7 +550,10 @@ class Trainer:
         d = self.run_dir / "rank_logs"
         d.mkdir(parents=True, exist_ok=True)
         path = d / f"rank{self.rank}.jsonl"
-        return path.open("a" if self.resumed_from is not None else "w")
+        f = path.open("a" if self.resumed_from is not None else "w")
+        if self.shards is not None:  # what this rank holds of the FSDP units' parameters
+            f.write(json.dumps({"fsdp_shards": self.shards}) + "\n")
+        return f
 
     def _ranks_agree(self, step: int) -> bool | None:
         """DDP: all-gather a weights digest and compare (a diverged rank is a bug worth knowing)."""
@@ -482,6 +573,8 @@ class Trainer:
     def _summary(self) -> str:
         c, p = self.cfg, self.param_counts
         frozen = ", ".join(f"{k}={v:,}" for k, v in self.frozen.items()) or "none"
+        if self.lora_params:
+            frozen += "; LoRA " + ", ".join(f"{k}={v:,}" for k, v in self.lora_params.items())
         where = f"resuming from {self.resumed_from} at step {self.start_step}" if self.resumed_from else "from step 0"
         return (f"contextvla train: {self.run_dir} | policy {self.policy_config.preset} "
                 f"({p['trainable']:,} trainable / {p['total']:,} params; frozen: {frozen}) | "
