@@ -42,12 +42,12 @@ def plan(dry: bool) -> dict:
     if dry:  # the same calls at tiny dimensions on the CPU: the script cannot rot unnoticed
         return {"device": "cpu", "preset": "tiny", "frames": 4,
                 "latency": dict(reps=1, warmup=0, phase_reps=1),
-                "train": dict(batch=[2], steps=1, warmup=0, max_predicted_gb=None, rows=["full", "contextvla-n2"]),
+                "train": dict(batch=[2], steps=1, warmup=0, max_predicted_gb=None, rows=["full", "contextvla-n2", "mem"]),
                 "demo": dict(steps=3, overrides=["batch_size=4", "device=cpu"]), "fsdp": dict(procs=2, device="cpu")}
     return {"device": "cuda", "preset": "pi0", "frames": 8,
             "latency": dict(reps=20, warmup=3, phase_reps=5),
             "train": dict(batch=[1, 4], steps=3, warmup=2, max_predicted_gb=70.0,
-                          rows=["single", "full", "contextvla-n2"]),
+                          rows=["single", "full", "contextvla-n2", "mem"]),
             "demo": dict(steps=200, overrides=["device=cuda", "precision=auto"]), "fsdp": dict(procs=1, device="cuda")}
 
 

@@ -23,12 +23,16 @@ def test_gpu_check_dry_run(tmp_path):
     assert summary["dry"] and set(summary["parts"]) == {"latency", "train", "demo", "fsdp"}
     assert all(p["ok"] for p in summary["parts"].values()), summary["parts"]
     lat = json.loads((tmp_path / "latency.json").read_text())
-    assert set(lat["heads"]["flow"]["rows"]) == {"single", "full", "contextvla", "contextvla+cache"}
+    assert set(lat["heads"]["flow"]["rows"]) == {"single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache"}
     train = json.loads((tmp_path / "train.json").read_text())
     assert train["timing"] == "sweep" and train["regimes"] == ["full-ft", "lora", "lora-frozen-vision", "expert-only"]
-    assert len(train["rows"]) == 4 * 2 * 2  # regimes x (full, contextvla-n2) x checkpointing
+    assert len(train["rows"]) == 4 * 3 * 2  # regimes x (full, contextvla-n2, mem) x checkpointing
     for name, row in train["rows"].items():
-        assert row["median_ms"] > 0 and row["model_peak_mb"] > 0 and row["trainable"] > 0, name
+        assert row["median_ms"] > 0 and row["trainable"] > 0, name
+        if "/mem" in name:  # measured only: the memory model says it does not cover mem
+            assert "mode='mem'" in row["model_note"], name
+        else:
+            assert row["model_peak_mb"] > 0, name
     demo = json.loads((tmp_path / "demo.json").read_text())
     assert demo["steps"] == 3 and demo["policy_preset"] == "demo" and demo["last_loss"] == demo["last_loss"]
     fsdp = json.loads((tmp_path / "fsdp.json").read_text())

@@ -236,7 +236,7 @@ class Trainer:
         self.param_counts = count_parameters(policy)
         self.tied = frozenset(ckpt_io.tied_duplicates(policy))
         self.ema = EMA(policy, cfg.ema.decay, cfg.ema.warmup) if cfg.ema.enabled else None
-        units = fsdp_units_present(policy, cfg.distributed.fsdp_wrap)
+        units = fsdp_units_present(policy, cfg.distributed.fsdp_wrap) if self.fsdp else []
         if self.own_fsdp:
             from . import fsdp
 
