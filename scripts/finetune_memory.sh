@@ -12,10 +12,11 @@
 # 3. `contextvla bench memory`: the GPU table and the history plot from the model, checked
 #    against these measurements.
 #
-# Every run holds /tmp/heavy.lock (shared machine); MAX_GB (default 12) caps what is started.
+# Every run holds $LOCK (default /tmp/heavy.lock: a shared machine); MAX_GB (default 12) caps what is started.
 set -euo pipefail
 OUT=${1:-outputs/finetune-memory}
 MAX_GB=${MAX_GB:-12}
+LOCK=${LOCK:-/tmp/heavy.lock}
 PY=${PY:-python}
 mkdir -p "$OUT"
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
@@ -33,7 +34,7 @@ run() {  # name, extra args... (one small invocation each: a run cut short keeps
   [ -f "$OUT/$name.json" ] && { echo "skip $name (exists)"; return; }
   echo "== $name"
   # shellcheck disable=SC2086
-  flock /tmp/heavy.lock $PY -m contextvla bench train $COMMON "$@" --out "$OUT/$name.json"
+  flock "$LOCK" $PY -m contextvla bench train $COMMON "$@" --out "$OUT/$name.json"
 }
 ROWS=full,contextvla-n2
 run S1 --frames 8 --regimes full-ft,lora,lora-frozen-vision,expert-only --rows "$ROWS" $S1
