@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fine-tuning memory on a CPU: what README's "Fine-tuning memory" section reports.
+# Fine-tuning memory on a CPU: what docs/finetuning.md's "Fine-tuning memory" section reports.
 #
 #   scripts/finetune_memory.sh [OUT_DIR]        (default outputs/finetune-memory)
 #

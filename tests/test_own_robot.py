@@ -20,7 +20,7 @@ from contextvla.policy import ContextVLAPolicy
 from contextvla.train import ConfigError, Trainer, TrainError, load_config
 
 QUIET = ["logging.progress_bar=false", "logging.tensorboard=false", "logging.loss_curve=false"]
-README = Path(__file__).resolve().parents[1] / "README.md"
+OWN_ROBOT_DOC = Path(__file__).resolve().parents[1] / "docs" / "own-robot.md"
 
 
 def write_foreign(root, *, cameras=("agentview",), state_dim=6, action_dim=7, episodes=2, length=12):
@@ -238,13 +238,13 @@ def test_generate_front_only_trains_and_evaluates_on_a_front_only_env(tmp_path, 
 
 
 def test_readme_own_env_example_runs(tmp_path, monkeypatch):
-    """The README's "Evaluating in your own environment" Python example, as written there."""
-    text = README.read_text()
+    """The "Evaluating in your own environment" Python example of docs/own-robot.md, as written there."""
+    text = OWN_ROBOT_DOC.read_text()
     block = re.search(r"<!-- example: own-env -->\s*```python\n(.*?)```", text, re.S)
-    assert block, "README has no own-env example block"
+    assert block, f"{OWN_ROBOT_DOC} has no own-env example block"
     monkeypatch.chdir(tmp_path)
     namespace: dict = {"__name__": "__main__"}  # as `python my_env.py` runs it
-    exec(compile(block.group(1), "README.md (own-env example)", "exec"), namespace)
+    exec(compile(block.group(1), "docs/own-robot.md (own-env example)", "exec"), namespace)
     results = json.loads((tmp_path / "outputs" / "eval" / "reach" / "results.json").read_text())
     assert results["episodes"] == 5 and results["env"]["cameras"] == ["agentview"]
     assert (tmp_path / "outputs" / "eval" / "reach" / "episodes.csv").is_file()
