@@ -43,7 +43,7 @@ after the context token is prepended at index 0), its Qwen chat template with
 ``<|vision_start|>``/``<|vision_end|>`` around each image, its prompt (the raw task) and its end token
 (``<|im_end|>``) are not, so the loaded model starts from the official weights but is not the official
 inference procedure. ``scripts/check_official_contextvla.py`` runs the official code on the same
-weights: equal to 3e-6 on our token sequence, and what each of these differences changes (README,
+weights: equal to 3e-6 on our token sequence, and what each of these differences changes (docs/parity.md,
 "Parity with the official ContextVLA code").
 """
 

@@ -32,7 +32,7 @@ whose own weights freeze; the SigLIP tower and the state / action projections tr
 openpi) with gradient checkpointing; ``pi0-expert-only`` freezes the whole VLM and trains the
 action expert and projections (LeRobot's ``train_expert_only``). Under bf16 precision the frozen
 weights are stored in bf16 (``frozen_dtype=auto``). Both keep the pi0 optimizer and schedule.
-Memory of each, measured and modelled: README, "Fine-tuning memory".
+Memory of each, modelled (and how the model is checked): docs/finetuning.md, "Fine-tuning memory at pi0's dimensions".
 
 ``tiny`` and ``cpu-small`` are for tests and CPU demos: the ``tiny`` / ``small`` policy presets,
 fp32, and a schedule short enough to finish in seconds / minutes.
