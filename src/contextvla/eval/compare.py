@@ -110,6 +110,13 @@ def bar_chart(results: Sequence[EvalResult], path: str | Path, title: str | None
     ax.set_title(title or (f"{results[0].task}: {n} episodes, 95% Wilson CI" if results else ""))
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(axis="y", alpha=0.3)
+    return save_figure(fig, path)
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Lay out, write (creating the folder) and close a matplotlib figure; the path written."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -203,12 +203,9 @@ def grid_plot(cells: Sequence[Mapping[str, Any]], path: str | Path, title: str |
     task = cells[0]["summary"]["task"] if cells else ""
     n = cells[0]["summary"]["episodes"] if cells else 0
     fig.suptitle(title or f"{task}: {n} episodes per point, same seeds", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    from .compare import save_figure
+
+    return save_figure(fig, path)
 
 
 def write_grid(cells: Sequence[Mapping[str, Any]], out_dir: str | Path) -> dict[str, Path]:
