@@ -270,6 +270,12 @@ def set_gradient_checkpointing(policy: nn.Module, enabled: bool) -> None:
             vlm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
         elif hasattr(vlm, "gradient_checkpointing_enable"):
             vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        # Hugging Face also hooks every input embedding (SigLIP's patch embedding included) to make
+        # its output require grad, which reentrant checkpointing needs and ours (non-reentrant) does
+        # not: left on, a frozen vision tower (expert-only, lora-frozen-vision) is recomputed and
+        # back-propagated through for nothing.
+        if hasattr(vlm, "disable_input_require_grads"):
+            vlm.disable_input_require_grads()
     elif getattr(vlm, "is_activation_checkpointing" if new else "is_gradient_checkpointing", False):
         vlm.activation_checkpointing_disable() if new else vlm.gradient_checkpointing_disable()
 
