@@ -407,6 +407,14 @@ def backbone_blocks(cfg: Any, l_past: int, l_cur: int, l_after: int) -> dict[str
             "final_tokens": l_after if l_past else l_cur, "kept_keys": kept}
 
 
+def frame_stack(s: Setup) -> int:
+    """The step's frames stacked in fp32 (the forward's first peak: while they are normalized to
+    [-1, 1], before the vision tower, three copies exist and nothing is saved yet)."""
+    cfg = s.config
+    frames = 1 if cfg.mode == "single" else cfg.num_frames
+    return s.batch * frames * len(cfg.cameras) * 3 * cfg.image_size[0] * cfg.image_size[1] * 4
+
+
 def _grad_work(tokens: int, width: int, mlp: int, c: int) -> int:
     """Gradient temporaries while backward runs through one block: the MLP intermediates' grads
     (three of tokens x mlp) and a few fp32 grads of the residual stream."""
@@ -431,7 +439,7 @@ def estimate(s: Setup) -> dict[str, Any]:
     cache = 0
     if s.checkpointing and s.precision == "bf16":  # the autocast cache holds the weight copies until the forward ends
         cache = 2 * (trainable - sum(wt["adapters"].values())) + 2 * sum(wt["adapters"].values())
-    forward = saved + sum(seg.unreachable for seg in flat) + cache + forward_work
+    forward = max(saved + sum(seg.unreachable for seg in flat) + cache + forward_work, 3 * frame_stack(s))
     remaining, accumulated, backward, where = saved, 0, 0, ""
     for seg in reversed(flat):
         accumulated += seg.grads

@@ -4,10 +4,15 @@ against measured ``bench train`` rows, and peak memory against history length (J
 The table is for a GPU (``device="cuda"``: CUDA's foreach AdamW temporaries), bf16: peak
 ``torch.cuda.max_memory_allocated`` as the model predicts it, per regime x mode x gradient
 checkpointing, at batch 1 and 4 and the largest batch that fits ``budget_gb`` (22 GB: a 24 GB
-card minus the CUDA context and allocator slack). Measured rows (CPU peak RSS) are compared with
-the model's CPU prediction: RSS grows by what the step allocates (gradients, AdamW states,
-activations, temporaries) over the weights already resident, so ``rss_delta`` is compared with
-``peak - weights``; the bytes autograd saved are compared exactly.
+card minus the CUDA context and allocator slack). Measured rows are compared with the model's
+prediction for their device:
+
+- the step's peak of live tensor memory (``tensor_step_peak``, :mod:`.live_memory`: what
+  ``torch.cuda.max_memory_allocated`` counts, measured on any device) against the model's peak
+  above the weights and AdamW's moments -- the check of the model itself;
+- on a CPU, the peak RSS growth (``rss_delta``: the step's tensors plus what the CPU allocator and
+  kernels keep) against ``peak - weights`` (AdamW's moments are allocated in the first step);
+- the bytes autograd saved, exactly.
 """
 
 from __future__ import annotations
@@ -89,6 +94,9 @@ def compare(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
             item["model_step_mb"] = r["model_peak_mb"] - r["model_weights_mb"]
             if item["measured_step_mb"]:
                 item["step_ratio"] = item["measured_step_mb"] / item["model_step_mb"]
+            if r.get("tensor_step_peak_mb") is not None and r.get("model_step_peak_mb"):
+                item.update(tensor_step_mb=r["tensor_step_peak_mb"], model_tensor_step_mb=r["model_step_peak_mb"],
+                            tensor_ratio=r["tensor_step_peak_mb"] / r["model_step_peak_mb"])
             if item["saved_mb"]:
                 item["saved_ratio"] = item["saved_mb"] / item["model_saved_mb"]
             out.append(item)
@@ -147,14 +155,16 @@ def plot(result: dict[str, Any], path: Path) -> Path:
             pts = ([(1, single[0])] if single else []) + pts
             if pts:
                 xs = [p[0] for p in pts]
-                ax.plot(xs, [p[1]["measured_step_mb"] / 1024 for p in pts], style, marker="o", color="#2ca02c",
-                        label=f"measured, {mode}")
-                ax.plot(xs, [p[1]["model_step_mb"] / 1024 for p in pts], style, marker="x", color="black",
-                        label=f"model (CPU), {mode}")
+                series = [("tensor_step_mb", "live tensors", "#2ca02c", "o"), ("model_tensor_step_mb", "model", "black", "x"),
+                          ("measured_step_mb", "RSS growth", "#bbbbbb", "s")]
+                for key, label, color, marker in series:
+                    if all(p[1].get(key) is not None for p in pts):
+                        ax.plot(xs, [p[1][key] / 1024 for p in pts], style, marker=marker, color=color,
+                                label=f"{label}, {mode}")
         ax.set_xscale("log", base=2)
         ax.set_xticks(frames, [str(f) for f in frames])
         ax.set_xlabel("frames (current included; 1 = single)")
-        ax.set_ylabel("GiB the step adds (peak RSS - RSS before)")
+        ax.set_ylabel("GiB the step adds")
         ax.set_title("pi0 dims on this CPU (measured): LoRA, frozen SigLIP,\ncheckpointing, batch 1", fontsize=9)
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -171,12 +181,13 @@ def run_memory(preset: str = "pi0", *, measured: Sequence[str | Path] = (), fram
                       "`contextvla bench train` JSON files",
               "gpu_table": gpu_table(preset, frames=frames, views=views, budget_gb=budget_gb, overrides=overrides),
               "measured": compare(measured), "history": history(preset, views=views, overrides=overrides)}
-    steps = [m["step_ratio"] for m in result["measured"] if m.get("step_ratio")]
-    saved = [m["saved_ratio"] for m in result["measured"] if m.get("saved_ratio")]
-    if steps:
-        result["model_check"] = {"rows": len(steps), "step_ratio_min": min(steps), "step_ratio_max": max(steps),
-                                 "saved_ratio_min": min(saved) if saved else None,
-                                 "saved_ratio_max": max(saved) if saved else None}
+    check = {}
+    for key in ("tensor_ratio", "step_ratio", "saved_ratio"):
+        vals = [m[key] for m in result["measured"] if m.get(key)]
+        if vals:
+            check.update({f"{key}_rows": len(vals), f"{key}_min": min(vals), f"{key}_max": max(vals)})
+    if check:
+        result["model_check"] = check
     return result
 
 
@@ -191,14 +202,17 @@ def format_table(result: dict[str, Any]) -> str:
                      f"{r['activations_gb']:.1f} | {r['peak_gb_b1']:.1f} | {r['peak_gb_b4']:.1f} | "
                      f"{r['max_batch_within_budget']} |")
     if result["measured"]:
-        lines += ["", "measured (peak RSS growth during the step) vs model; saved = bytes autograd saved",
-                  "| file | row | frames | ms/step | measured GiB | model GiB | ratio | saved GiB | model saved | ratio |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", "measured vs model, GiB the step adds: live tensors (what a GPU allocator provides) and, on a CPU, "
+                  "peak RSS growth; saved = bytes autograd saved",
+                  "| file | row | frames | ms/step | tensors | model | ratio | RSS growth | model | ratio | saved | "
+                  "model saved | ratio |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for m in result["measured"]:
             def g(key: str) -> str:
                 return "" if m.get(key) is None else f"{m[key] / 1024:.2f}"
 
             lines.append(f"| {m['file']} | {m['row']} | {m['frames']} | {m['median_ms'] or float('nan'):.0f} | "
+                         f"{g('tensor_step_mb')} | {g('model_tensor_step_mb')} | {m.get('tensor_ratio', math.nan):.2f} | "
                          f"{g('measured_step_mb')} | {g('model_step_mb')} | {m.get('step_ratio', math.nan):.2f} | "
                          f"{g('saved_mb')} | {g('model_saved_mb')} | {m.get('saved_ratio', math.nan):.3f} |")
     return "\n".join(lines)

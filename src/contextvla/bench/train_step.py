@@ -38,6 +38,7 @@ from typing import Any, Callable, Sequence
 import torch
 
 from .latency import bench_config, bar_chart, machine_info, summarize, sync
+from .live_memory import LiveTensorPeak, resident_bytes, resident_tensors
 from .memory_model import REGIMES, SavedTensors, Setup, estimate
 
 MARK = "CONTEXTVLA_TRAIN_RESULT "
@@ -165,16 +166,18 @@ def _setup(spec: dict[str, Any]):
 
 
 def _step(policy: Any, batch: dict[str, Any], opt: torch.optim.Optimizer, device: str, bf16: bool,
-          counter: SavedTensors | None = None) -> tuple[float, float]:
-    """One step as the trainer runs it: gradients freed after the previous step, autocast forward."""
+          counter: SavedTensors | None = None, live: LiveTensorPeak | None = None) -> tuple[float, float]:
+    """One step as the trainer runs it: gradients freed after the previous step, autocast forward;
+    ``live`` (if given) watches the whole step."""
     t = time.perf_counter()
-    opt.zero_grad(set_to_none=True)
-    with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16), \
-            (counter if counter is not None else contextlib.nullcontext()):
-        loss, _ = policy(batch)
-    loss.backward()
-    opt.step()
-    sync(device)
+    with live if live is not None else contextlib.nullcontext():
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16), \
+                (counter if counter is not None else contextlib.nullcontext()):
+            loss, _ = policy(batch)
+        loss.backward()
+        opt.step()
+        sync(device)
     return (time.perf_counter() - t) * 1e3, float(loss.detach())
 
 
@@ -206,6 +209,7 @@ def predicted(spec: dict[str, Any], cfg: Any) -> dict[str, Any]:
     mb = 2 ** 20
     return {"model_peak_mb": est["peak"] / mb, "model_weights_mb": est["weights"] / mb,
             "model_activations_mb": est["activations"] / mb, "model_saved_in_forward_mb": est["saved_in_forward"] / mb,
+            "model_step_peak_mb": est["phases"][est["peak_phase"]] / mb,  # above the weights and AdamW's moments
             "model_peak_phase": est["peak_phase"]}
 
 
@@ -224,10 +228,16 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
         cuda_before = torch.cuda.memory_allocated(device)
     times, loss = [], float("nan")
     n = spec["warmup"] + spec["steps"]
-    counter = None
+    counter = live = None
+    resident = 0
     for i in range(n):
-        counter = SavedTensors(policy) if spec.get("count_saved") and i == n - 1 else None
-        ms, loss = _step(policy, batch, opt, device, bf16, counter)
+        last = i == n - 1
+        counter = SavedTensors(policy) if spec.get("count_saved") and last else None
+        if last:  # the last step's live tensors (the steady state: AdamW's moments exist from step 2 on)
+            held = resident_tensors(policy, opt, batch)
+            resident, live = resident_bytes(held), LiveTensorPeak(ignore=held)
+            del held
+        ms, loss = _step(policy, batch, opt, device, bf16, counter, live)
         if i >= spec["warmup"]:
             times.append(ms)
     out = summarize(times)
@@ -239,6 +249,10 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
     out["rss_peak_since"] = "first step" if reset_ok else "process start"
     if counter is not None:
         out["saved_in_forward_mb"] = counter.bytes / 2**20
+    if live is not None:  # the tensor memory a GPU allocator would provide (no CPU allocator caching)
+        out["tensor_resident_mb"] = resident / 2**20
+        out["tensor_step_peak_mb"] = live.peak / 2**20
+        out["tensor_peak_mb"] = (resident + live.peak) / 2**20
     if on_cuda:
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
         out["cuda_delta_mb"] = out["cuda_peak_mb"] - cuda_before / 2**20
@@ -438,6 +452,8 @@ def _ratios(result: dict[str, Any]) -> None:
         ratios[name] = {"speedup_vs_full": ref["median_ms"] / r["median_ms"]}
         if ref.get(mem_key) and r.get(mem_key):
             ratios[name]["memory_vs_full"] = r[mem_key] / ref[mem_key]
+        if ref.get("tensor_step_peak_mb") and r.get("tensor_step_peak_mb"):
+            ratios[name]["tensor_memory_vs_full"] = r["tensor_step_peak_mb"] / ref["tensor_step_peak_mb"]
         if base == "contextvla-n2":
             key = "n2_speedup_vs_full >= 3" if name == "contextvla-n2" else f"{name}: n2_speedup_vs_full >= 3"
             targets[key] = {"value": ratios[name]["speedup_vs_full"],
@@ -456,8 +472,8 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [f"training step (zero_grad + forward + backward + AdamW): preset {result['preset']}, {result['frames']} "
              f"frames x {result['views']} views, batch {result['batch']}, {result['device']} {result['dtype']}, "
              f"{result['threads']} threads, median of {result['steps']} ({result['timing']})",
-             f"  {'row':<{width}} {'median ms':>10} {'vs full':>8} {'peak MB':>9} {'delta MB':>9} {'model MB':>9} "
-             f"{'saved MB':>9} {'model saved':>11}"]
+             f"  {'row':<{width}} {'median ms':>10} {'vs full':>8} {'peak MB':>9} {'delta MB':>9} {'tensor MB':>9} "
+             f"{'model MB':>9} {'saved MB':>9} {'model saved':>11}"]
     for name, r in result["rows"].items():
         sp = result.get("ratios", {}).get(name, {}).get("speedup_vs_full")
 
@@ -465,7 +481,8 @@ def format_table(result: dict[str, Any]) -> str:
             return "" if r.get(key) is None else format(r[key], fmt)
 
         lines.append(f"  {name:<{width}} {num('median_ms', '.1f'):>10} {'' if sp is None else f'{sp:.2f}x':>8} "
-                     f"{num(peak):>9} {num(mem):>9} {num('model_peak_mb'):>9} {num('saved_in_forward_mb'):>9} "
+                     f"{num(peak):>9} {num(mem):>9} {num('tensor_peak_mb'):>9} {num('model_peak_mb'):>9} "
+                     f"{num('saved_in_forward_mb'):>9} "
                      f"{num('model_saved_in_forward_mb'):>11}")
     for name, why in result["skipped"].items():
         lines.append(f"  {name:<{width}} skipped: {why}")
