@@ -8,7 +8,8 @@ trainer prepares a run (``train.setup.prepare_for_training``: LoRA, freezing, st
 checkpointing): ``dtype="bfloat16"`` is the trainer's bf16 (autocast, trainable weights fp32,
 frozen weights bf16), ``"float32"`` plain fp32. The median over ``steps`` timed steps after
 ``warmup``. Each row also records the analytic model's prediction (``memory_model.estimate``)
-and, with ``count_saved``, the bytes autograd saved in the last step's forward. On CPU the configurations' steps are timed in one
+and, with ``count_saved``, the bytes autograd saved in a training forward (run before the
+measured steps: its hooks change what checkpointing frees). On CPU the configurations' steps are timed in one
 process, round-robin (``timing="interleaved"``: on a shared machine the ratios stay meaningful);
 on CUDA each configuration is timed alone. Peak memory always comes from a fresh subprocess per
 configuration (``python -m contextvla.bench.train_step --child SPEC``), so that it is its own:
@@ -165,15 +166,23 @@ def _setup(spec: dict[str, Any]):
     return cfg, policy, batch, opt
 
 
+def _saved_in_forward(policy: Any, batch: dict[str, Any], device: str, bf16: bool) -> int:
+    """Bytes autograd saves in one training forward (no backward, no step)."""
+    with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16), \
+            SavedTensors(policy) as counter:
+        loss, _ = policy(batch)
+    del loss
+    return counter.bytes
+
+
 def _step(policy: Any, batch: dict[str, Any], opt: torch.optim.Optimizer, device: str, bf16: bool,
-          counter: SavedTensors | None = None, live: LiveTensorPeak | None = None) -> tuple[float, float]:
+          live: LiveTensorPeak | None = None) -> tuple[float, float]:
     """One step as the trainer runs it: gradients freed after the previous step, autocast forward;
     ``live`` (if given) watches the whole step."""
     t = time.perf_counter()
     with live if live is not None else contextlib.nullcontext():
         opt.zero_grad(set_to_none=True)
-        with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16), \
-                (counter if counter is not None else contextlib.nullcontext()):
+        with torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16):
             loss, _ = policy(batch)
         loss.backward()
         opt.step()
@@ -219,6 +228,9 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
     bf16 = _precision(spec.get("dtype", "float32")) == "bf16"
     cfg, policy, batch, opt = _setup(spec)
     on_cuda = torch.device(device).type == "cuda"
+    saved = None
+    if spec.get("count_saved"):  # in a forward of its own: its hooks change what checkpointing frees (measured:
+        saved = _saved_in_forward(policy, batch, device, bf16)  # +54% live tensors in a checkpointed step)
     gc.collect()
     rss_before = _rss_mb()
     reset_ok = _reset_peak_rss()
@@ -228,16 +240,14 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
         cuda_before = torch.cuda.memory_allocated(device)
     times, loss = [], float("nan")
     n = spec["warmup"] + spec["steps"]
-    counter = live = None
+    live = None
     resident = 0
     for i in range(n):
-        last = i == n - 1
-        counter = SavedTensors(policy) if spec.get("count_saved") and last else None
-        if last:  # the last step's live tensors (the steady state: AdamW's moments exist from step 2 on)
+        if i == n - 1:  # the last step's live tensors (the steady state: AdamW's moments exist from step 2 on)
             held = resident_tensors(policy, opt, batch)
             resident, live = resident_bytes(held), LiveTensorPeak(ignore=held)
             del held
-        ms, loss = _step(policy, batch, opt, device, bf16, counter, live)
+        ms, loss = _step(policy, batch, opt, device, bf16, live)
         if i >= spec["warmup"]:
             times.append(ms)
     out = summarize(times)
@@ -247,8 +257,8 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
     out["rss_before_mb"] = rss_before
     out["rss_delta_mb"] = None if rss_before is None else peak - rss_before
     out["rss_peak_since"] = "first step" if reset_ok else "process start"
-    if counter is not None:
-        out["saved_in_forward_mb"] = counter.bytes / 2**20
+    if saved is not None:
+        out["saved_in_forward_mb"] = saved / 2**20
     if live is not None:  # the tensor memory a GPU allocator would provide (no CPU allocator caching)
         out["tensor_resident_mb"] = resident / 2**20
         out["tensor_step_peak_mb"] = live.peak / 2**20
