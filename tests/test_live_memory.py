@@ -85,3 +85,15 @@ def test_memory_model_against_live_tensors_at_a_second_width():
         # measured 0.88-1.08 when written (the checkpointed LoRA rows over-predicted, expert-only's under)
         assert 0.8 < ratio < 1.15, (name, ratio)
     assert res["ratios"]["lora/contextvla-n2"]["tensor_memory_vs_full"] < 0.9  # measured 0.77
+
+
+def test_counting_saved_bytes_does_not_change_the_measured_peak():
+    """Autograd's saved-tensor hooks (how the saved bytes are counted) change what non-reentrant
+    checkpointing frees: on tiny, a checkpointed step held 1.5x the live tensors under them. The
+    bench counts them in a forward of its own, so the measured step is the trainer's."""
+    spec = dict(name="t", mode="full", regime="lora-frozen-vision", checkpointing=True, preset="tiny", frames=4,
+                views=2, batch=1, steps=1, warmup=1, dtype="float32", compress_layer=2)
+    counted = train_step.measure({**spec, "count_saved": True})
+    plain = train_step.measure(spec)
+    assert counted["saved_in_forward_mb"] > 0 and "saved_in_forward_mb" not in plain
+    assert counted["tensor_step_peak_mb"] == plain["tensor_step_peak_mb"]
