@@ -55,7 +55,11 @@ REGIMES = {  # train-config overrides of each fine-tuning regime (what `bench tr
 # ----------------------------------------------------------------------------------------------
 class SavedTensors:
     """``with SavedTensors(model) as s: loss = model(batch)`` -> ``s.bytes``: bytes of the distinct
-    storages autograd saved for backward, parameters excluded (the activation memory)."""
+    storages autograd saved for backward, parameters excluded (the activation memory). Storages
+    are keyed by address: one freed during the forward and a later one at its address count once,
+    so with checkpointing, where some saved storages are freed before the forward ends, the count
+    varies from call to call (``small``, one configuration: 0.49-0.62 MiB over six calls);
+    uncheckpointed it matches the model within 3% (tests/test_memory_model.py)."""
 
     def __init__(self, module: torch.nn.Module | None = None):
         self._params = {p.untyped_storage().data_ptr() for p in module.parameters()} if module is not None else set()
