@@ -305,6 +305,26 @@ def test_drop_discards_the_past_at_block_n(tiny_config):
     assert not torch.allclose(actions(policy, batch), actions(ctx, batch))
 
 
+def test_contextvla_weights_run_as_drop_equal_an_unattendable_context_token(tiny_config, monkeypatch):
+    """What docs/results.md uses to ask whether a trained policy reads m: evaluating a contextvla
+    checkpoint with ``mode=drop`` is that policy with nothing allowed to attend to its context token."""
+    ctx = make(tiny_config)
+    as_drop = make(tiny_config, mode="drop")
+    as_drop.load_state_dict(ctx.state_dict())
+    batch = random_batch(tiny_config)
+    with_m = actions(ctx, batch)
+    pool = context._pool
+
+    def unattendable(h, valid):
+        m, has_past = pool(h, valid)
+        return m, torch.zeros_like(has_past)
+
+    monkeypatch.setattr(context, "_pool", unattendable)
+    without_m = actions(ctx, batch)
+    assert not torch.allclose(with_m, without_m)  # m is read by this (random) policy
+    torch.testing.assert_close(without_m, actions(as_drop, batch), atol=1e-5, rtol=1e-5)
+
+
 def test_padded_leading_frames_equal_shorter_history(tiny_config):
     long_policy = make(tiny_config, num_frames=4)
     short_policy = make(tiny_config, num_frames=2)
