@@ -113,8 +113,14 @@ def _args(argv):
     return p.parse_args(argv)
 
 
-def test_cli_strategies_and_delays_on_a_builtin_task(tmp_path, tiny_config, capsys):
+@pytest.mark.parametrize("auto_ms", [130.0, 20.0], ids=["auto-equals-explicit", "auto-differs"])
+def test_cli_strategies_and_delays_on_a_builtin_task(tmp_path, tiny_config, capsys, monkeypatch, auto_ms):
+    """``--delay auto`` next to an explicit delay, whatever the machine measures: the latency is pinned
+    (130 ms at 20 Hz = 3 steps, the explicit delay: two cells share a delay; 20 ms = 1 step)."""
     pytest.importorskip("mujoco")
+    from contextvla.eval import realtime
+
+    monkeypatch.setattr(realtime, "measure_latency_ms", lambda *a, **k: auto_ms)
     from contextvla.policy import ContextVLAPolicy
 
     from contextvla.config import ConventionsConfig
@@ -130,7 +136,11 @@ def test_cli_strategies_and_delays_on_a_builtin_task(tmp_path, tiny_config, caps
                              "--strategy", "sync", "--strategy", "rtc", "--delay-steps", "3", "--delay", "auto"]))
     assert rc == 0, capsys.readouterr().err
     text = capsys.readouterr().out
-    assert "| ckpt | rtc | 3 |" in text and "(auto)" in text and "| ckpt | sync | - |" in text
+    auto_steps = math.ceil(auto_ms / 1e3 * 20)
+    assert "| ckpt | rtc | 3 |" in text and f"| ckpt | rtc | {auto_steps} (auto) |" in text
+    assert "| ckpt | sync | - |" in text
+    cells = json.loads((out / "realtime.json").read_text())
+    assert sorted(c["delay_steps"] for c in cells if c["strategy"] == "rtc") == sorted([3, auto_steps])
     assert (out / "realtime.png").is_file() and (out / "rtc-dauto" / "ckpt" / "results.json").is_file()
     assert eval_cli.run(_args(["--task", "clench", "--policy", str(tmp_path / "ckpt"), "--delay-steps", "2",
                                "--out", str(out), "--no-progress"])) == 2

@@ -210,7 +210,7 @@ def base_digest(policy: nn.Module, trained: set[str] | frozenset[str]) -> str:
     """sha256 over the names, dtypes and bytes of every parameter not in ``trained`` (the frozen
     base the adapters were trained against), in base-name order."""
     h = hashlib.sha256()
-    frozen = sorted((base_name(n), p) for n, p in policy.named_parameters() if n not in trained)
+    frozen = sorted(((base_name(n), p) for n, p in policy.named_parameters() if n not in trained), key=lambda t: t[0])
     for name, p in frozen:
         t = p.detach().to("cpu").contiguous()
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())

@@ -149,7 +149,7 @@ def plot(result: dict[str, Any], path: Path) -> Path:
     if measured:
         ax = axes[0][2]
         for mode, style in (("full", "--"), ("contextvla-n2", "-")):
-            pts = sorted((m["frames"], m) for m in measured if f"/{mode}+" in m["row"])
+            pts = sorted(((m["frames"], m) for m in measured if f"/{mode}+" in m["row"]), key=lambda p: p[0])
             single = [m for m in result["measured"] if m["file"].startswith("pi0") and not m["overrides"]
                       and m["row"] == "lora-frozen-vision/single+ckpt"]
             pts = ([(1, single[0])] if single else []) + pts

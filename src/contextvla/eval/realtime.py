@@ -135,11 +135,17 @@ def realtime_grid(policies: Sequence[Any], env: Any, *, strategies: Sequence[str
     return cells
 
 
+def _cell_order(c: Mapping[str, Any]) -> tuple[int, int, bool]:
+    """Sort key of a grid cell within one policy: strategy, delay, then explicit before ``auto``
+    (two cells can share a delay when ``auto`` measures an explicit one)."""
+    return STRATEGIES.index(c["strategy"]), int(c["delay_steps"]), bool(c.get("delay_auto"))
+
+
 def grid_table(cells: Sequence[Mapping[str, Any]]) -> str:
     lines = ["| policy | strategy | delay (steps) | success | partial | switch jump mean / max | step jump mean "
              "| jerk mean | held steps / episode | ms per chunk |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for c in sorted(cells, key=lambda c: (c["policy"], STRATEGIES.index(c["strategy"]), int(c["delay_steps"]))):
+    for c in sorted(cells, key=lambda c: (c["policy"], *_cell_order(c))):
         s = c["summary"]
         su, pa, sm, rt, rep = s["success"], s["partial_success"], s["smoothness"] or {}, s["realtime"], \
             s["replan_latency_ms"]
@@ -170,8 +176,9 @@ def grid_plot(cells: Sequence[Mapping[str, Any]], path: str | Path, title: str |
     delays = sorted({int(c["delay_steps"]) for c in cells if c["strategy"] != "sync"}) or [0]
     for p in policies:
         for strategy in ("naive", "rtc"):
-            pts = sorted((int(c["delay_steps"]), c["summary"]) for c in cells
-                         if c["policy"] == p and c["strategy"] == strategy)
+            # an "auto" delay can equal an explicit one: order by (delay, auto), never by the summaries
+            pts = [(int(c["delay_steps"]), c["summary"]) for c in sorted(
+                (c for c in cells if c["policy"] == p and c["strategy"] == strategy), key=_cell_order)]
             if not pts:
                 continue
             ls, marker = styles[strategy]
