@@ -2,7 +2,7 @@
 and ``contextvla`` (``qwen2_5_vl`` backbone, ``contextvla`` mode, FAST head) on the same weights and the same
 8-frame x 3-view input at tiny Qwen dims, and measure where they differ.
 
-    python scripts/check_official_contextvla.py [--side /work/side/contextvla-official] [--json out.json]
+    python scripts/check_official_contextvla.py [--side DIR]  # default $CONTEXTVLA_OFFICIAL_ENV or .side/contextvla-official [--json out.json]
 
 Prints ONE line: the max |diff| of the logits at the FAST positions when the official forward is run on our
 token sequence with our position policy (``aligned``; exit 1 above ``--tol``), then the max |diff| each
@@ -10,10 +10,10 @@ official rule contributes on its own, and the official procedure as a whole. ``-
 
 Side environment (the official code pins transformers 4.53.2; this project needs 5.x), e.g.::
 
-    python3.11 -m venv /work/side/contextvla-official/venv
-    /work/side/contextvla-official/venv/bin/pip install torch==2.13.0 transformers==4.53.2 safetensors==0.6.2 \\
+    python3.11 -m venv .side/contextvla-official/venv
+    .side/contextvla-official/venv/bin/pip install torch==2.13.0 transformers==4.53.2 safetensors==0.6.2 \\
         tokenizers==0.21.4 numpy==1.26.4
-    git clone <huiwon-jang/ContextVLA> /work/side/contextvla-official/ContextVLA   # tested at commit 325d6aa
+    git clone <huiwon-jang/ContextVLA> .side/contextvla-official/ContextVLA   # tested at commit 325d6aa
 
 The official side (``scripts/official_contextvla_side.py``, run with the side interpreter) draws the weights,
 saves them as its trainer does and reloads them through its own ``from_pretrained``; this side loads the same
@@ -46,7 +46,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-DEFAULT_SIDE = "/work/side/contextvla-official"
+from contextvla.side_envs import official_env
+
+DEFAULT_SIDE = str(official_env())
 OFFICIAL_VOCAB, FAST_FIRST, FAST_COUNT = 153713, 151665, 2048
 CAMERAS = ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"]  # the official 3 views, frame-major
 TASKS = ["pick up the red cube", "open the top drawer!"]  # equal byte length: no padding

@@ -31,8 +31,8 @@ Prints ONE line with the measured max |diff|s; exits 1 if a check fails (its nam
 
 Side environment (once; ``pip`` takes torch's CUDA build from PyPI, ~5 GB, it runs on the CPU)::
 
-    PYENV_VERSION=3.12.1 python3.12 -m venv /work/side/lerobot061
-    P=/work/side/lerobot061/bin/pip
+    PYENV_VERSION=3.12.1 python3.12 -m venv .side/lerobot061
+    P=.side/lerobot061/bin/pip
     $P install torch==2.13.0 "transformers>=5.4,<5.6" "numpy>=2.0,<2.3" safetensors "huggingface-hub>=1.6,<2"
     $P install --no-deps lerobot==0.6.1 torchvision==0.28.0
     $P install "draccus>=0.11.6,<0.12" einops packaging termcolor Pillow gymnasium opencv-python-headless \\
@@ -41,7 +41,7 @@ Side environment (once; ``pip`` takes torch's CUDA build from PyPI, ~5 GB, it ru
 ``pip`` then warns that lerobot 0.6.1 asks for torch<2.12 and torchvision<0.27: its pi0 code runs
 on 2.13. If a machine-wide pip constraint file blocks these versions, run the installs with
 ``PIP_CONSTRAINT=`` (or ``pip --isolated``). ``--lerobot-env`` (default ``$CONTEXTVLA_LEROBOT_ENV``,
-else ``/work/side/lerobot061``) names the environment; ``tests/test_pi0_parity.py`` runs this
+else ``.side/lerobot061`` in the repository: ``contextvla.side_envs``) names the environment; ``tests/test_pi0_parity.py`` runs this
 script when it exists and skips otherwise.
 """
 
@@ -58,8 +58,10 @@ from pathlib import Path
 
 import torch
 
+from contextvla.side_envs import lerobot_env
+
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_ENV = "/work/side/lerobot061"
+DEFAULT_ENV = str(lerobot_env())
 TOL = 1e-5
 BF16_REL = 0.02  # two bf16 implementations (eager vs SDPA attention) differ by bf16 rounding: ~1% measured
 LEROBOT_VOCAB = 257152  # hard-coded by LeRobot's PaliGemmaWithExpertModel

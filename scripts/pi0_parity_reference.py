@@ -1,6 +1,6 @@
 """The LeRobot side of ``check_pi0_parity.py``: runs LeRobot 0.6.1's own pi0 and writes what it computes.
 
-    /work/side/lerobot061/bin/python scripts/pi0_parity_reference.py OUT_DIR
+    .side/lerobot061/bin/python scripts/pi0_parity_reference.py OUT_DIR
 
 Runs in the side environment (Python 3.12, lerobot 0.6.1; recipe in ``check_pi0_parity.py``),
 never imports contextvla. Nothing in LeRobot is edited: two names are replaced in

@@ -1,5 +1,6 @@
 """Parity with the official ContextVLA code (``scripts/check_official_contextvla.py``), where its side environment
-exists (``CONTEXTVLA_OFFICIAL_ENV``, default /work/side/contextvla-official); skipped with the reason otherwise."""
+exists (``CONTEXTVLA_OFFICIAL_ENV``, default ``.side/contextvla-official`` in the repository, see
+``contextvla.side_envs``); skipped with the reason otherwise."""
 
 import json
 import os
@@ -9,8 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from contextvla.side_envs import official_env
+
 ROOT = Path(__file__).resolve().parents[1]
-SIDE = Path(os.environ.get("CONTEXTVLA_OFFICIAL_ENV", "/work/side/contextvla-official"))
+SIDE = official_env()
 NEEDED = [SIDE / "venv" / "bin" / "python", SIDE / "ContextVLA" / "qwen_fast" / "src" / "models" / "layer_wrapper.py"]
 
 

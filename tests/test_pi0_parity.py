@@ -1,7 +1,7 @@
 """``single`` mode against LeRobot 0.6.1's own pi0 (scripts/check_pi0_parity.py).
 
 Needs the side environment with LeRobot (recipe in the script's docstring), found at
-``$CONTEXTVLA_LEROBOT_ENV`` (default /work/side/lerobot061). Without it the test skips and says
+``$CONTEXTVLA_LEROBOT_ENV`` (default ``.side/lerobot061`` in the repository, see ``contextvla.side_envs``). Without it the test skips and says
 why: CI does not have it.
 """
 
@@ -13,8 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from contextvla.side_envs import lerobot_env
+
 ROOT = Path(__file__).resolve().parent.parent
-ENV = Path(os.environ.get("CONTEXTVLA_LEROBOT_ENV", "/work/side/lerobot061"))
+ENV = lerobot_env()
 
 
 @pytest.mark.slow
