@@ -5,13 +5,24 @@ down, 7 cm wide, 6 cm tall, graspable by their side walls), gantry gripper, ``fr
 
 Randomisation (per seed), designed so that after the cube is covered nothing in a single frame
 says which cup hides it:
-- two sites X and Y are drawn i.i.d. uniformly in x in [-0.17, 0.17], y in [-0.08, 0.10], at
+- two sites X and Y are drawn i.i.d. uniformly in x in [-0.17, 0.09], y in [-0.08, 0.10], at
   least 15 cm apart; the cube starts at X and the *far* cup (``cup_1``) at Y;
-- the *near* cup (``cup_0``) starts 10-12 cm from the cube in a uniformly random direction (and
-  >= 12 cm from the far cup), so it is always clearly the nearer one;
+- the *near* cup (``cup_0``) starts 10-12 cm from the cube, to its right (+x) within +-30
+  degrees, and >= 12 cm from the far cup, so it is always clearly the nearer one;
 - the gripper starts open at a random point above the cups (z in [0.14, 0.18]).
-Once covered, the two cups stand at X and Y, and (X, Y) is exchangeable: the distribution of the
-scene is the same with the two cups swapped.
+A layout is kept only if the offset is valid from both sites (the near cup inside its box and
+clear of the other site either way), so the acceptance is symmetric in X and Y. Once covered, the
+two cups stand at X and Y, and (X, Y) is exchangeable: the distribution of the scene is the same
+with the two cups swapped.
+
+Why the near cup's direction is constrained (it was uniform over 360 degrees until the ranking
+grid): with a uniform direction, choosing the first cup is a relation between two identical cups
+and the cube, and no policy trained here (1M-parameter backbones, 64 px, 120 demonstrations)
+learnt it: every method went to the cube and pushed it aside (0/20 covered). With the near cup
+on the cube's right, the first target is a fixed function of where the (distinctly coloured) cube
+is, and what is left is the memory problem the task is for. The expert tolerates about 2 cm of
+error in the cup grasp and in the placement over the cube (measured: 20/20 covered with 2 cm
+offsets, 13/20 with 3 cm in the grasp).
 
 ``reset(options=...)`` keys: ``cube_xy``, ``near_cup_xy``, ``far_cup_xy``, ``gripper_start``.
 
@@ -42,7 +53,9 @@ CUBE_HALF = 0.02
 CUP_HALF = 0.035  # outer half-width
 CUP_HEIGHT = 0.06
 SITE_LOW = np.array([-0.17, -0.08])
-SITE_HIGH = np.array([0.17, 0.10])
+SITE_HIGH = np.array([0.09, 0.10])
+NEAR_ANGLE = np.deg2rad(30.0)  # the near cup's direction from the cube: +x within +-30 degrees
+NEAR_DIST = (0.10, 0.12)
 NEAR_LOW = np.array([-0.20, -0.11])
 NEAR_HIGH = np.array([0.20, 0.13])
 START_LOW = (-0.15, -0.08, 0.14)
@@ -63,13 +76,18 @@ class CoverStackEnv(SimEnv):
             scene.add_cup(cup, half_width=CUP_HALF, height=CUP_HEIGHT)
 
     def sample_episode(self, rng: np.random.Generator, options: dict) -> dict[str, Any]:
+        def fits(site: np.ndarray, other: np.ndarray, offset: np.ndarray) -> bool:
+            near = site + offset
+            return bool(np.all(near >= NEAR_LOW) and np.all(near <= NEAR_HIGH) and np.linalg.norm(near - other) >= 0.12)
+
         for _ in range(10_000):
             x, y = rng.uniform(SITE_LOW, SITE_HIGH), rng.uniform(SITE_LOW, SITE_HIGH)
             if np.linalg.norm(x - y) < 0.15:
                 continue
-            theta, r = rng.uniform(0, 2 * np.pi), rng.uniform(0.10, 0.12)
-            near = x + r * np.array([np.cos(theta), np.sin(theta)])
-            if np.all(near >= NEAR_LOW) and np.all(near <= NEAR_HIGH) and np.linalg.norm(near - y) >= 0.12:
+            theta, r = rng.uniform(-NEAR_ANGLE, NEAR_ANGLE), rng.uniform(*NEAR_DIST)
+            offset = r * np.array([np.cos(theta), np.sin(theta)])
+            if fits(x, y, offset) and fits(y, x, offset):  # symmetric in the two sites: they stay exchangeable
+                near = x + offset
                 break
         else:  # pragma: no cover - the acceptance rate is high
             raise RuntimeError("could not sample a cover-stack layout")
