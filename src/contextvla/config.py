@@ -503,6 +503,21 @@ def _demo() -> dict[str, Any]:
     )
 
 
+def _deep() -> dict[str, Any]:
+    # The `demo` policy with pi0's shape: a deeper, narrower VLM (12 blocks of width 64 instead of 4 of
+    # 96) and an expert as deep, with n = 2, so the past frames reach 2 of 12 blocks directly (pi0:
+    # 2 of 18; demo: 2 of 4) and the other 10 know the past only through the context token. Same
+    # vision tower, images, chunks and tokenizer as `demo`. Measured with 1 thread, batch 32, 8 frames
+    # x 2 views (`contextvla bench train --preset deep ...`): a contextvla n=2 train step 0.83 s vs
+    # 1.08 s for `demo` (its 4 blocks put half of the network on all 8 frames); full 1.77 s vs 1.58 s.
+    d = _demo()
+    d["backbone"]["text"] = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=12, num_attention_heads=2,
+                                 num_key_value_heads=1, head_dim=32)
+    d["expert"] = dict(hidden_size=48, intermediate_size=96, num_hidden_layers=12, num_attention_heads=2,
+                       num_key_value_heads=1, head_dim=32)
+    return d
+
+
 def _pi0() -> dict[str, Any]:
     # The real pi0 dimensions: PaliGemma-3B/224 (SigLIP so400m/14 + Gemma 2B) and the Gemma 300M action expert.
     return dict(
@@ -587,5 +602,5 @@ def _qwen_3b() -> dict[str, Any]:
     )
 
 
-PRESETS = {"tiny": _tiny, "demo": _demo, "small": _small, "cpu-small": _small, "pi0": _pi0, "qwen_tiny": _qwen_tiny,
+PRESETS = {"tiny": _tiny, "demo": _demo, "deep": _deep, "small": _small, "cpu-small": _small, "pi0": _pi0, "qwen_tiny": _qwen_tiny,
            "qwen_3b": _qwen_3b}

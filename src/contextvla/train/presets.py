@@ -136,6 +136,13 @@ def _cpu_demo() -> dict[str, Any]:
     )
 
 
+def _cpu_deep() -> dict[str, Any]:
+    # `cpu-demo`'s recipe on the `deep` policy (12 blocks, n = 2: pi0's depth ratio at CPU scale).
+    d = _cpu_demo()
+    d["policy_preset"] = "deep"
+    return d
+
+
 def _tiny() -> dict[str, Any]:
     # Seconds on a CPU: for tests and smoke runs.
     return dict(
@@ -163,6 +170,7 @@ TRAIN_PRESETS = {
     "groot-real": _real(_groot),
     "cpu-small": _cpu_small,
     "cpu-demo": _cpu_demo,
+    "cpu-deep": _cpu_deep,
     "tiny": _tiny,
 }
 
