@@ -19,7 +19,13 @@ from ``front`` (fixed) and ``wrist`` (on the hand), 64 x 64 by default (``image_
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(expert.act(obs))
 
-Demonstrations: :func:`contextvla.sim.generate.generate_dataset` / ``contextvla generate``.
+``make_env(name, variants=True)``: per episode, colours, the front camera's pose, the light and the
+instruction's wording (``obs["task"]``, one of the task's paraphrases) are randomized from a stream
+of their own, so a seed's layout and expert actions stay the same (:mod:`contextvla.sim.variants`;
+``env.variant`` records them): for pretraining a base policy on a mixture of all the tasks.
+
+Demonstrations: :func:`contextvla.sim.generate.generate_dataset` / ``contextvla generate`` (one
+task, several, or ``all`` interleaved; ``--variants``).
 Rendering is headless through EGL: this package sets ``MUJOCO_GL=egl`` unless it is set, which
 only works if ``mujoco`` was not imported before it.
 """
@@ -52,7 +58,7 @@ EXPERTS: dict[str, type[ScriptedExpert]] = {
 
 
 def make_env(name: str, **kwargs) -> SimEnv:
-    """Create a built-in task by name (``image_size``, ``cameras``, ``max_episode_steps``, ...)."""
+    """Create a built-in task by name (``image_size``, ``cameras``, ``max_episode_steps``, ``variants``, ...)."""
     key = name.replace("_", "-").lower()
     if key not in TASKS:
         raise KeyError(f"unknown task {name!r}; available: {', '.join(TASKS)}")

@@ -18,6 +18,9 @@ Conventions (identical for every task, also in ``env.conventions``):
   e.g. pnp-twice's "then stop and hold" phase).
 - ``reset(seed=..., options=...)``: identical seeds give identical episodes; ``options`` may
   override a task's sampled initial conditions (each task documents its keys).
+- ``variants=True``: every reset also samples colours, the front camera's pose, the light and the
+  instruction's wording (``obs["task"]``) from a stream of their own, leaving the layout as it is
+  for that seed (:mod:`contextvla.sim.variants`); ``env.variant`` records them. Default off.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ import numpy as np
 from gymnasium import spaces
 
 from .scene import FINGER_MAX, WORKSPACE_HIGH, WORKSPACE_LOW, Scene
+from .variants import Variants
+from .variants import compact as compact_variant
 
 CONTROL_HZ = 20
 N_SUBSTEPS = 25
@@ -107,6 +112,7 @@ class SimEnv(gym.Env, abc.ABC):
         max_episode_steps: int | None = None,
         terminate_on_success: bool = False,
         render_mode: str | None = "rgb_array",
+        variants: bool = False,
     ) -> None:
         super().__init__()
         self.image_hw = _as_hw(image_size)
@@ -125,6 +131,9 @@ class SimEnv(gym.Env, abc.ABC):
         self.build_scene(scene)
         self.model = scene.compile()
         self.data = mujoco.MjData(self.model)
+        self._variants = Variants(self.model, self.name, self.task_description) if variants else None
+        self.variant: dict[str, Any] = {}  # this episode's variant (empty without variants)
+        self.instruction = self.task_description  # this episode's instruction (obs["task"])
         self._renderer: mujoco.Renderer | None = None
         self._view_renderers: dict[int, mujoco.Renderer] = {}
 
@@ -178,12 +187,17 @@ class SimEnv(gym.Env, abc.ABC):
         self.partial_success = False
         self.episode_id += 1
         self.task_params = self.sample_episode(self.np_random, dict(options or {}))
+        if self._variants is not None:  # its own stream: the layout above is the same without variants
+            self.variant = self._variants.new_episode(seed)
+            self.instruction = self.variant["instruction"]
         mujoco.mj_forward(self.model, self.data)
         # let objects settle onto their supports (a few ms; the gripper holds its pose)
         mujoco.mj_step(self.model, self.data, nstep=10)
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         extras = self.evaluate()
+        if self._variants is not None:
+            extras["variant"] = compact_variant(self.variant)
         return self._observation(), self._info(extras)
 
     def step(self, action):
@@ -203,6 +217,10 @@ class SimEnv(gym.Env, abc.ABC):
         truncated = self.t >= self.max_episode_steps
         terminated = bool(self.success and self.terminate_on_success)
         return self._observation(), float(self.success), terminated, truncated, self._info(extras)
+
+    def describe(self) -> dict[str, Any]:
+        """Extra facts for evaluation records (``results.json``): ``variants`` when they are on."""
+        return {"variants": True} if self._variants is not None else {}
 
     def render(self):
         return self.render_camera(self.cameras[0])
@@ -251,7 +269,7 @@ class SimEnv(gym.Env, abc.ABC):
     def _observation(self) -> dict[str, Any]:
         obs: dict[str, Any] = {f"observation.images.{c}": self.render_camera(c) for c in self.cameras}
         obs["observation.state"] = self.state()
-        obs["task"] = self.task_description
+        obs["task"] = self.instruction
         return obs
 
     def _info(self, extras: dict[str, Any]) -> dict[str, Any]:
