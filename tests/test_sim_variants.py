@@ -229,3 +229,33 @@ def test_cli_all_tasks_and_bad_task(tmp_path, capsys):
                  "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "unknown task 'stack'; valid: pnp-twice, cover-stack, clench, pick-place, or 'all'" in err
+
+
+def test_mixture_reads_as_multi_frame_windows_and_trains(mixture, tmp_path):
+    from contextvla.cli import main
+    from contextvla.data import MultiFrameDataset
+
+    s = read_summary(mixture)
+    ds = MultiFrameDataset(mixture, num_frames=4, frame_stride=2, action_horizon=10)
+    for ep in (0, 3, 7):  # windows of differently long tasks stay inside their episode
+        start, end = ds.base.episode_bounds(ep)
+        for row, pad in ((start, [True, True, True, False]), (end - 1, [False] * 4)):
+            item = ds[row]
+            assert int(item["episode_index"]) == ep and item["task"] in PARAPHRASES[s["episode_tasks"][ep]]
+            assert item["observation.images.front"].shape == (4, 3, 32, 32)
+            assert item["observation.images.front_is_pad"].tolist() == pad
+        assert ds[end - 1]["action_is_pad"].tolist() == [False] + [True] * 9
+    # the tiny preset's byte prompts hold 48 tokens: the longest instruction needs 91 (89 bytes + bos + newline)
+    assert main(["train", "--preset", "tiny", f"dataset.path={mixture}", "steps=2", "batch_size=2",
+                 f"output_dir={tmp_path / 'run'}", "policy.max_text_len=96", "logging.progress_bar=false"]) == 0
+    assert (tmp_path / "run" / "final").is_dir()
+
+
+def test_eval_on_variants(tmp_path, capsys):
+    from contextvla.cli import main
+
+    out = tmp_path / "eval"
+    assert main(["eval", "--task", "clench", "--policy", "expert", "--env-arg", "variants=true", "--episodes", "2",
+                 "--videos", "0", "--out", str(out), "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["env"]["variants"] is True and results["success"]["k"] == 2
