@@ -36,6 +36,8 @@ class TrainRun:
     data: Path
     run_dir: Path
     overrides: list[str] = field(default_factory=list)  # train-config overrides of this run (``key=value``)
+    preset: str | None = None  # this run's train preset and steps (None: the ones train_runs is given)
+    steps: int | None = None
 
 
 def train_command(run: TrainRun, preset: str, steps: int, common: Sequence[str] = (),
@@ -81,7 +83,7 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
     timings: dict[str, float] = {}
     queue: list[tuple[TrainRun, list[str]]] = []
     for run in runs:
-        cmd = train_command(run, preset, steps, common, extra)
+        cmd = train_command(run, run.preset or preset, run.steps or steps, common, extra)
         saved = read_json(run.run_dir / time_name)
         if is_trained(run.run_dir):
             if check_settings and "overrides" in saved and saved["overrides"] != cmd[4:]:  # after "train"
@@ -111,7 +113,7 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
                 run.run_dir.mkdir(parents=True, exist_ok=True)
                 log = open(run.run_dir / log_name, "w")  # noqa: SIM115 (closed when the run ends)
                 slot = free_slots.pop(0)
-                bar = tqdm(total=steps, desc=f"train {run.name:<10}", position=slot, unit="step")
+                bar = tqdm(total=run.steps or steps, desc=f"train {run.name:<10}", position=slot, unit="step")
                 running[run.name] = (run, cmd, launch(cmd, log, env), time.perf_counter(), log, bar, slot)
             time.sleep(POLL_S)
             for name in list(running):
@@ -129,7 +131,7 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
                 if check_settings:
                     record["overrides"] = cmd[4:]
                 (run.run_dir / time_name).write_text(json.dumps(record))
-                bar.n = steps
+                bar.n = run.steps or steps
                 bar.close()
                 del running[name]
                 free_slots.append(slot)

@@ -230,6 +230,12 @@ def resolve_budget(args: argparse.Namespace) -> Budget:
 # command line
 # ----------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from . import ranking
+
+    p.add_argument("--protocol", choices=("tables", "ranking"), default="tables",
+                   help="tables: the paper-style Table 4 / Table 7 runs (one training seed, below); ranking: several "
+                        "training seeds per cell in three regimes, paired seed x episode statistics (contextvla.ranking)")
+    ranking.add_arguments(p)
     p.add_argument("--suite", choices=sorted(SUITES), default="nonmarkov", help="the task suite")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="cpu",
                    help="cpu: the demo policy (cpu-demo preset), 1 thread x 2 jobs; gpu: the small policy on CUDA")
@@ -251,6 +257,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "protocol", "tables") == "ranking":
+        from . import ranking
+
+        return ranking.run(args)
     start = time.perf_counter()
     try:
         budget = resolve_budget(args)

@@ -1,0 +1,186 @@
+"""`contextvla reproduce --protocol ranking`: the plan (regimes x tasks x methods x seeds, seed-major),
+what counts as done (records, not checkpoints), the report from records on disk, the errors."""
+
+import argparse
+import json
+
+import pytest
+
+from contextvla import ranking, ranking_report
+from contextvla.cli import main
+from contextvla.experiments import train_command
+
+
+def _args(**kw):
+    base = dict(out=None, tasks=None, only=None, regimes=None, seeds=None, eval_episodes=None, jobs=None, workers=None,
+                inspect_episodes=None, overrides=[], fresh=False, dry_run=False)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_plan_is_seed_major_with_the_finetuned_regime_first():
+    s = ranking.settings_from_args(_args(seeds=["0,1"]))
+    cells = ranking.plan(s)
+    assert s.regimes == ["finetune-deep", "scratch-deep", "scratch-demo"] and s.tasks == list(ranking.TASKS)
+    per_seed = 3 * (4 + 2 + 2)
+    assert len(cells) == 2 * per_seed and all(c.seed == 0 for c in cells[:per_seed])
+    assert [c.key for c in cells[:5]] == ["finetune-deep/pnp-twice/single/s0", "finetune-deep/pnp-twice/full/s0",
+                                          "finetune-deep/pnp-twice/contextvla/s0", "finetune-deep/pnp-twice/drop/s0",
+                                          "finetune-deep/clench/single/s0"]
+    assert {c.method for c in cells if c.regime != "finetune-deep"} == {"contextvla", "drop"}
+    only = ranking.plan(ranking.settings_from_args(_args(only=["contextvla"], regimes=["scratch-demo"], seeds=["2"])))
+    assert [c.key for c in only] == [f"scratch-demo/{t}/contextvla/s2" for t in ranking.TASKS]
+
+
+def test_train_runs_carry_the_regime_the_method_and_the_base(tmp_path):
+    s = ranking.settings_from_args(_args(out=tmp_path))
+    ft = ranking.train_run(s, ranking.Cell("finetune-deep", "clench", "contextvla", 1))
+    cmd = train_command(ft, ft.preset, ft.steps)
+    assert ft.preset == "cpu-deep" and ft.steps == ranking.FINETUNE_STEPS
+    assert f"init_from={tmp_path / 'base' / 'run' / 'final'}" in cmd and "seed=1" in cmd
+    assert "policy.mode=contextvla" in cmd and "policy.num_frames=8" in cmd and "policy.compress_layer=2" in cmd
+    assert "optimizer.lr=3e-4" in cmd
+    sc = ranking.train_run(s, ranking.Cell("scratch-demo", "clench", "drop", 0))
+    cmd = train_command(sc, sc.preset, sc.steps)
+    assert sc.preset == "cpu-demo" and sc.steps == 1500 and not any(c.startswith("init_from") for c in cmd)
+    assert sc.run_dir == tmp_path / "runs" / "scratch-demo" / "clench" / "drop" / "s0"
+
+
+def _fake_eval(path, successes, seeds):
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "results.json").write_text(json.dumps({"seeds": seeds, "per_episode": [{"success": bool(x)}
+                                                                                 for x in successes]}))
+
+
+def _fake_trained(s, cell):
+    run = ranking.train_run(s, cell)
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = train_command(run, run.preset, run.steps, (), s.extra)
+    (run.run_dir / "train_time.json").write_text(json.dumps({"seconds": 60.0, "overrides": cmd[4:]}))
+
+
+def test_a_cell_is_done_from_its_records_alone_and_only_with_its_settings(tmp_path):
+    s = ranking.settings_from_args(_args(out=tmp_path, eval_episodes=4))
+    drop = ranking.Cell("scratch-demo", "clench", "drop", 0)
+    assert not ranking.cell_done(s, drop)
+    _fake_trained(s, drop)
+    assert not ranking.cell_done(s, drop)  # trained, not evaluated
+    _fake_eval(ranking.eval_dir(s, drop), [1, 0, 1, 1], s.eval_seeds)
+    assert ranking.cell_done(s, drop)  # no checkpoint needed
+    assert not ranking.cell_done(ranking.settings_from_args(_args(out=tmp_path, eval_episodes=5)), drop)
+    other = ranking.settings_from_args(_args(out=tmp_path, eval_episodes=4, overrides=["optimizer.lr=1e-4"]))
+    assert not ranking.cell_done(other, drop)  # trained with other settings
+    ctx = ranking.Cell("scratch-demo", "clench", "contextvla", 0)
+    _fake_trained(s, ctx)
+    _fake_eval(ranking.eval_dir(s, ctx), [1, 1, 1, 1], s.eval_seeds)
+    assert not ranking.cell_done(s, ctx)  # a contextvla run is also inspected
+    _fake_eval(ranking.eval_dir(s, ctx, masked=True), [1, 0, 1, 1], s.eval_seeds)
+    d = ranking.inspect_dir(s, ctx)
+    d.mkdir(parents=True)
+    (d / "inspect.json").write_text(json.dumps({"attention": {}, "probe": {}}))
+    assert ranking.cell_done(s, ctx)
+
+
+def test_report_from_records(tmp_path):
+    s = ranking.settings_from_args(_args(out=tmp_path, eval_episodes=10, regimes=["finetune-deep,scratch-deep"],
+                                         tasks=["clench,pnp-twice"]))
+    tmp_path.mkdir(exist_ok=True)
+    (tmp_path / "protocol.json").write_text(json.dumps(ranking.protocol_record(s)))
+    rates = {"single": [1, 2, 1], "full": [6, 7, 5], "contextvla": [9, 8, 9], "drop": [5, 6, 4]}
+    for regime in ("finetune-deep", "scratch-deep"):
+        for task in ("clench", "pnp-twice"):
+            for m in ranking.REGIMES[regime].methods:
+                for seed in s.seeds:
+                    if (regime, task, m, seed) == ("scratch-deep", "pnp-twice", "drop", 2):
+                        continue  # a missing seed
+                    k = rates[m][seed] - (3 if regime == "scratch-deep" else 0)
+                    _fake_eval(ranking.eval_dir(s, ranking.Cell(regime, task, m, seed)), [1] * k + [0] * (10 - k),
+                               s.eval_seeds)
+    _fake_eval(tmp_path / "base" / "eval" / "clench", [1] * 2 + [0] * 8, s.eval_seeds)
+    md = ranking_report.write(tmp_path)
+    data = json.loads((tmp_path / "results.json").read_text())
+    summary = data["numbers"]["summary"]
+    assert summary["finetune-deep/clench/contextvla"]["k"] == [9, 8, 9]
+    assert summary["finetune-deep/average/contextvla"]["mean"] == pytest.approx(26 / 30)
+    assert summary["scratch-deep/pnp-twice/drop"]["seeds"] == 2 and "scratch-deep/average/drop" not in summary
+    paired = {(p["regime"], p["task"], p["a"], p["b"]): p for p in data["numbers"]["paired"]}
+    assert paired[("finetune-deep", "clench", "contextvla", "drop")]["diff"] == pytest.approx(11 / 30)
+    assert ("scratch-deep", "pnp-twice", "contextvla", "drop") not in paired  # drop lacks seed 2 there
+    across = {(x["isolates"], x["method"], x["task"]): x for x in data["numbers"]["across"]}
+    assert across[("pretraining", "contextvla", "clench")]["diff"] == pytest.approx(0.3)
+    assert "| contextvla | 87% [" in md and "(9/8/9)" in md and "(2 of 3 seeds)" in md
+    assert "| - | 2/10 |" in md  # the base alone (tasks in grid order): pnp-twice not evaluated, clench 2/10
+    assert (tmp_path / "ranking.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_errors_and_dry_run(tmp_path, capsys):
+    assert main(["reproduce", "--protocol", "ranking", "--regimes", "scratch-imagined", "--out", str(tmp_path)]) == 2
+    assert "unknown regime(s) ['scratch-imagined']" in capsys.readouterr().err
+    assert main(["reproduce", "--protocol", "ranking", "--tasks", "pick-place", "--out", str(tmp_path)]) == 2
+    assert "the ranking grid's tasks" in capsys.readouterr().err
+    assert main(["reproduce", "--protocol", "ranking", "--seeds", "0,0", "--out", str(tmp_path)]) == 2
+    assert "repeats a seed" in capsys.readouterr().err
+    assert main(["reproduce", "--protocol", "ranking", "--seeds", "1", "--dry-run", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "24 run(s), 0 already done" in out and out.count("contextvla train --preset") == 24
+    assert not (tmp_path / "protocol.json").exists()
+
+
+@pytest.mark.slow
+def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch, capsys):
+    """Datasets, the base (variant mixture, single-frame training, its own evaluation), fine-tuned and
+    scratch runs, their evaluations and the contextvla diagnostics; then, with every checkpoint
+    deleted, a second invocation finds everything done and only rewrites the report."""
+    from dataclasses import replace
+
+    from contextvla import experiments
+    from helpers import InProcessTrain
+
+    monkeypatch.setattr(experiments, "POLL_S", 0.01)
+    monkeypatch.setattr(experiments, "launch", InProcessTrain)
+    monkeypatch.setattr(ranking, "DEMOS", 2)
+    monkeypatch.setattr(ranking, "EVAL_MAX_STEPS", 6)
+    monkeypatch.setattr(ranking, "BASE", replace(ranking.BASE, episodes_per_task=1, steps=2))
+    monkeypatch.setattr(ranking, "REGIMES", {k: replace(r, steps=2) for k, r in ranking.REGIMES.items()})
+    inspected = []
+
+    def fake_inspect_cli(cmd):  # `contextvla inspect` has its own tests: here only that it is called
+        out = ranking.Path(cmd[cmd.index("--out") + 1])
+        out.mkdir(parents=True)
+        (out / "inspect.json").write_text(json.dumps({"attention": {}, "probe": {}}))
+        inspected.append(cmd[cmd.index("--policy") + 1])
+        return argparse.Namespace(returncode=0, stderr="")
+
+    monkeypatch.setattr(ranking, "run_inspect", fake_inspect_cli)
+    argv = ["reproduce", "--protocol", "ranking", "--tasks", "clench", "--seeds", "0", "--eval-episodes", "1",
+            "--jobs", "1", "--set", "logging.progress_bar=false", "--set", "logging.tensorboard=false",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "8 run(s), 0 already done" in text
+    base = tmp_path / "base" / "run" / "final"
+    cfg = json.loads((base / "config.json").read_text())
+    assert cfg["mode"] == "single" and cfg["num_frames"] == 1 and cfg["preset"] == "deep"
+    from contextvla.sim.generate import read_summary
+
+    mix = read_summary(tmp_path / "base" / "data")
+    assert mix["variants"] is True and mix["tasks"] == list(ranking.BASE_TASKS)
+    ft = json.loads((tmp_path / "runs" / "finetune-deep" / "clench" / "contextvla" / "s0" / "final" /
+                     "config.json").read_text())
+    assert ft["mode"] == "contextvla" and ft["num_frames"] == 8 and ft["preset"] == "deep"
+    demo = json.loads((tmp_path / "runs" / "scratch-demo" / "clench" / "drop" / "s0" / "final" /
+                       "config.json").read_text())
+    assert demo["preset"] == "demo" and demo["mode"] == "drop"
+    assert sorted(inspected) == sorted(str(tmp_path / "runs" / r / "clench" / "contextvla" / "s0" / "final")
+                                       for r in ranking.REGIMES)
+    masked = json.loads((tmp_path / "eval" / "scratch-deep" / "clench" / "contextvla-m-masked" / "s0" /
+                         "results.json").read_text())
+    assert masked["policy_info"]["mode"] == "drop"
+    md = (tmp_path / "results.md").read_text()
+    assert "## finetune-deep" in md and "## The pretrained base by itself" in md and "What the context token" in md
+
+    for ckpt in tmp_path.glob("runs/**/model.safetensors"):
+        if "base" not in ckpt.parts:
+            ckpt.unlink()
+    monkeypatch.setattr(experiments, "launch", lambda *a: pytest.fail("trained again"))
+    assert main(argv) == 0
+    assert "8 run(s), 8 already done" in capsys.readouterr().out
