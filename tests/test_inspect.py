@@ -1,0 +1,177 @@
+"""`contextvla inspect`: attention on the context token recomputed exactly."""
+
+import pytest
+import torch
+
+from contextvla.backbones import blocks
+from contextvla.context import CONTEXT
+from contextvla.inspect.attention import (
+    ContextAttention,
+    call_probabilities,
+    context_column,
+    record_blocks,
+    stream_calls,
+    weighted_values,
+)
+from contextvla.inspect.trace import trace_window, window_features
+from contextvla.policy import ContextVLAPolicy
+from helpers import fixed_noise, random_batch
+
+
+def _policy(cfg, seed=0):
+    torch.manual_seed(seed)
+    return ContextVLAPolicy(cfg, load_backbone_weights=False).eval()
+
+
+def _accumulate(policy, trace):
+    cfg = policy.config
+    acc = ContextAttention(cfg.num_layers, cfg.compress_layer, cfg.backbone.text.num_attention_heads,
+                           cfg.expert.num_attention_heads)
+    acc.add(trace.prefix, trace.prefix_calls, trace.suffix_calls, trace.has_past)
+    return acc
+
+
+def _pad_past(batch, cfg, rows, frames):
+    """Mark history frames ``frames`` of samples ``rows`` as padding (copies of the first frame)."""
+    out = dict(batch)
+    for cam in cfg.cameras:
+        key = f"observation.images.{cam}"
+        pad = torch.zeros(len(batch["task"]), cfg.num_frames, dtype=torch.bool)
+        for r in rows:
+            pad[r, frames] = True
+        out[key + "_is_pad"] = pad
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the probabilities are the model's
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("preset", ["tiny", "qwen_tiny"])
+def test_probabilities_reproduce_every_block_call(preset):
+    from contextvla import ContextVLAConfig
+
+    cfg = ContextVLAConfig.from_preset(preset, normalization={"observation.state": "identity", "action": "identity"})
+    policy = _policy(cfg)
+    batch = _pad_past(random_batch(cfg, 2, with_actions=False), cfg, rows=[1], frames=[0])  # one padded frame
+    trace = trace_window(policy, batch, noise=fixed_noise(cfg))
+    # recording changes nothing: the same actions as the plain call, and no hook is left behind
+    torch.testing.assert_close(trace.actions, policy.predict_action_chunk(batch, noise=fixed_noise(cfg)), rtol=0,
+                               atol=0)
+    assert all(not layer._forward_hooks for layer in [*policy.backbone.layers, *policy.head.expert.layers])
+    # below n: past + stream calls; from n: one stream call per block; the expert: one per layer per step
+    n, big_n = cfg.compress_layer, cfg.num_layers
+    assert len(trace.prefix_calls) == n + big_n
+    assert len(trace.suffix_calls) == big_n * cfg.num_inference_steps
+    for call in trace.prefix_calls + trace.suffix_calls:
+        probs = call_probabilities(call)
+        mask = call.mask[:, None].expand_as(probs)
+        assert torch.all(probs[~mask] == 0.0)  # a masked key gets exactly 0
+        torch.testing.assert_close(probs.sum(-1), torch.ones_like(probs[..., 0]), rtol=0, atol=1e-6)
+        q, _, _ = blocks.project(call.block, call.h, call.cos, call.sin)
+        sdpa = blocks.attend(q, call.keys, call.values, call.mask, blocks.scale_of(call.block))
+        mine = weighted_values(probs, call.values)
+        torch.testing.assert_close(mine, sdpa, rtol=0, atol=1e-5)
+        torch.testing.assert_close(blocks.finish(call.block, call.h, mine), call.out, rtol=0, atol=1e-5)
+
+
+@torch.no_grad()
+def test_mass_on_m_equals_sdpa_reading_an_indicator_value(tiny_config):
+    """Independently of our softmax: SDPA with values = 1 at the m key and 0 elsewhere outputs, per
+    head, exactly the probability each query puts on m."""
+    cfg = tiny_config
+    policy = _policy(cfg)
+    batch = random_batch(cfg, 2, with_actions=False)
+    trace = trace_window(policy, batch, noise=fixed_noise(cfg))
+    summary = _accumulate(policy, trace).summary()
+    m_col = context_column(trace.prefix)
+    assert m_col == 0 and trace.prefix.kinds[0] == CONTEXT
+    current = (trace.prefix.kinds == 1)[None] & trace.prefix.hidden_valid
+    text = (trace.prefix.kinds == 2)[None] & trace.prefix.hidden_valid
+    assert sorted(summary) == [str(i) for i in range(cfg.compress_layer, cfg.num_layers)]
+    for call in stream_calls(trace.prefix_calls, cfg.num_layers)[cfg.compress_layer:]:
+        q, _, _ = blocks.project(call.block, call.h, call.cos, call.sin)
+        onehot = torch.zeros_like(call.values)
+        onehot[:, :, m_col] = 1.0
+        on_m = blocks.attend(q, call.keys, onehot, call.mask, blocks.scale_of(call.block))  # (B, L, H * d)
+        on_m = on_m.view(*on_m.shape[:2], q.shape[1], -1)[..., 0]  # (B, L, H)
+        for head in range(q.shape[1]):
+            for kind, sel in (("current", current), ("text", text)):
+                expect = float(on_m[..., head][sel].mean())
+                assert summary[str(call.layer)][str(head)][kind] == pytest.approx(expect, abs=1e-6)
+                uniform = float((1.0 / call.mask.sum(-1).double())[sel].mean())
+                assert summary[str(call.layer)][str(head)][f"uniform_{kind}"] == pytest.approx(uniform, abs=1e-12)
+    # the action expert's queries: every denoising step, all of its tokens
+    layer = cfg.num_layers - 1
+    calls = [c for c in trace.suffix_calls if c.layer == layer]
+    expect = []
+    for call in calls:
+        q, _, _ = blocks.project(call.block, call.h, call.cos, call.sin)
+        onehot = torch.zeros_like(call.values)
+        onehot[:, :, m_col] = 1.0
+        on_m = blocks.attend(q, call.keys, onehot, call.mask, blocks.scale_of(call.block))
+        expect.append(on_m.view(*on_m.shape[:2], q.shape[1], -1)[..., 0])
+    expect = torch.cat(expect, dim=1)  # (B, steps * Ls, H)
+    for head in range(expect.shape[-1]):
+        assert summary[str(layer)][str(head)]["action"] == pytest.approx(float(expect[..., head].mean()), abs=1e-6)
+
+
+def test_an_unattendable_m_gets_exactly_zero_and_its_window_is_left_out(tiny_config):
+    cfg = tiny_config
+    policy = _policy(cfg)
+    batch = random_batch(cfg, 2, with_actions=False)
+    every_past_padded = _pad_past(batch, cfg, rows=[1], frames=list(range(cfg.num_frames - 1)))
+    trace = trace_window(policy, every_past_padded, noise=fixed_noise(cfg))
+    assert trace.has_past.tolist() == [True, False]
+    for call in stream_calls(trace.prefix_calls, cfg.num_layers)[cfg.compress_layer:] + trace.suffix_calls:
+        if call.layer < cfg.compress_layer:
+            continue
+        probs = call_probabilities(call)
+        others = probs[1, :, 1:, 0] if call in trace.prefix_calls else probs[1, :, :, 0]  # m itself may see itself
+        assert torch.all(others == 0.0)
+        assert bool((probs[0, :, :, 0] > 0).all())  # sample 0 has its m
+    acc = _accumulate(policy, trace)
+    assert acc.windows == 2 and acc.windows_without_past == 1
+    alone = _accumulate(policy, trace_window(policy, {k: (v[:1] if k != "task" else v[:1]) for k, v in batch.items()},
+                                             noise=fixed_noise(cfg)[:1]))
+    for block, heads in alone.summary().items():
+        for head, row in heads.items():
+            for key, value in row.items():
+                assert acc.summary()[block][head][key] == pytest.approx(value, abs=1e-6), (block, head, key)
+    features = window_features(trace, cfg.compress_layer, cfg.num_layers)
+    assert set(features) == {"m", "current_block_n", "current_last_block"}
+
+
+def test_contextvla_weights_run_as_drop_put_nothing_on_m(tiny_config):
+    cfg = tiny_config
+    ctx = _policy(cfg)
+    drop = ContextVLAPolicy(cfg.replace(mode="drop"), load_backbone_weights=False).eval()
+    drop.load_state_dict(ctx.state_dict())
+    batch = random_batch(cfg, 1, with_actions=False)  # one prompt length: the uniform shares are 1 / keys exactly
+    t_ctx = trace_window(ctx, batch, noise=fixed_noise(cfg, 1))
+    t_drop = trace_window(drop, batch, noise=fixed_noise(cfg, 1))
+    assert context_column(t_drop.prefix) is None and context_column(t_ctx.prefix) == 0
+    for call in t_drop.prefix_calls + t_drop.suffix_calls:  # still the model's own attention
+        torch.testing.assert_close(blocks.finish(call.block, call.h, weighted_values(call_probabilities(call),
+                                                                                      call.values)),
+                                   call.out, rtol=0, atol=1e-5)
+    s_drop, s_ctx = _accumulate(drop, t_drop).summary(), _accumulate(ctx, t_ctx).summary()
+    for block in s_drop:
+        for head in s_drop[block]:
+            d, c = s_drop[block][head], s_ctx[block][head]
+            assert d["current"] == d["text"] == d["action"] == 0.0
+            assert c["current"] > 0 and c["text"] > 0 and c["action"] > 0
+            # one key fewer to spread over: PaliGemma's bidirectional prefix, every token sees m in contextvla
+            assert 1.0 / d["uniform_current"] == pytest.approx(1.0 / c["uniform_current"] - 1.0)
+            assert 1.0 / d["uniform_text"] == pytest.approx(1.0 / c["uniform_text"] - 1.0)
+    assert "m" not in window_features(t_drop, cfg.compress_layer, cfg.num_layers)
+
+
+def test_hooks_are_removed_when_the_recorded_call_fails(tiny_config):
+    policy = _policy(tiny_config)
+    with pytest.raises(RuntimeError, match="boom"):
+        with record_blocks(policy.backbone.layers):
+            raise RuntimeError("boom")
+    assert all(not layer._forward_hooks for layer in policy.backbone.layers)
+    with pytest.raises(TypeError, match="DecoderBlock"):
+        with record_blocks([torch.nn.Linear(2, 2)]):
+            pass
