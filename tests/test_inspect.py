@@ -1,5 +1,6 @@
-"""`contextvla inspect`: attention on the context token recomputed exactly."""
+"""`contextvla inspect`: attention on the context token recomputed exactly, the phase probe."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,6 +14,7 @@ from contextvla.inspect.attention import (
     stream_calls,
     weighted_values,
 )
+from contextvla.inspect.probe import balanced_accuracy, evaluate_probe, fit_logistic, phase_label, probe
 from contextvla.inspect.trace import trace_window, window_features
 from contextvla.policy import ContextVLAPolicy
 from helpers import fixed_noise, random_batch
@@ -175,3 +177,52 @@ def test_hooks_are_removed_when_the_recorded_call_fails(tiny_config):
     with pytest.raises(TypeError, match="DecoderBlock"):
         with record_blocks([torch.nn.Linear(2, 2)]):
             pass
+
+
+# ----------------------------------------------------------------------------------------------
+# the probe
+# ----------------------------------------------------------------------------------------------
+def _planted(n, dim, classes, signal, seed):
+    rng = np.random.default_rng(seed)
+    y = rng.choice(classes, size=n, p=[0.7] + [0.3 / (len(classes) - 1)] * (len(classes) - 1))
+    x = rng.normal(size=(n, dim))
+    directions = rng.normal(size=(len(classes), dim))
+    x += signal * directions[np.searchsorted(classes, y)]
+    return x, y
+
+
+@pytest.mark.parametrize("classes", [[0, 1], [0, 1, 2, 3]])
+def test_probe_recovers_a_planted_signal_and_not_noise(classes):
+    x, y = _planted(600, 12, classes, signal=3.0, seed=0)
+    r = evaluate_probe(x[:300], y[:300], x[300:], y[300:])
+    assert r["accuracy"] > 0.98 and r["balanced_accuracy"] > 0.97
+    assert r["majority"] == pytest.approx(np.mean(y[300:] == 0), abs=0.05) and r["n_train"] == r["n_test"] == 300
+    noise, y2 = _planted(600, 12, classes, signal=0.0, seed=1)
+    r = evaluate_probe(noise[:300], y2[:300], noise[300:], y2[300:])
+    assert r["accuracy"] < r["majority"] + 0.05
+    assert r["balanced_accuracy"] < 1.0 / len(classes) + 0.1
+    assert r["majority_balanced"] == pytest.approx(1.0 / len(set(y2[300:])))
+
+
+def test_probe_splits_by_episode_and_scores_by_hand():
+    assert balanced_accuracy(np.array([0, 0, 0, 1]), np.array([0, 0, 1, 1])) == pytest.approx((2 / 3 + 1) / 2)
+    # the label is the episode's parity: a feature that names the episode cannot generalize to new episodes
+    episodes = np.repeat(np.arange(4), 10)
+    labels = episodes % 2
+    onehot = np.eye(4)[episodes]
+    r = probe({"episode": onehot, "label": labels[:, None] + 0.01 * np.random.default_rng(0).normal(size=(40, 1))},
+              labels, episodes, n_episodes=4)
+    assert r["episode"]["n_train"] == 20 and r["episode"]["n_test"] == 20
+    assert r["episode"]["accuracy"] == pytest.approx(0.5)  # unseen episodes look like nothing it was fitted on
+    assert r["label"]["accuracy"] == 1.0
+    one = fit_logistic(np.zeros((3, 2)), np.array([1, 1, 1]))
+    assert one.predict(np.ones((2, 2))).tolist() == [1, 1]
+
+
+def test_phase_labels_from_the_env_info():
+    assert phase_label("pnp-twice", {"partial_success": True}) == 1
+    assert phase_label("cover-stack", {"partial_success": False}) == 0
+    assert phase_label("pick-place", {"partial_success": True}) == 1
+    assert [phase_label("clench", {"cycles": c, "partial_success": c > 0}) for c in (0, 1, 4, 5, 7)] == [0, 1, 4, 5, 5]
+    with pytest.raises(KeyError, match="no phase label"):
+        phase_label("libero_spatial", {})
