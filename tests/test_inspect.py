@@ -1,4 +1,6 @@
-"""`contextvla inspect`: attention on the context token recomputed exactly, the phase probe."""
+"""`contextvla inspect`: attention on the context token recomputed exactly, the phase probe, the command."""
+
+import json
 
 import numpy as np
 import pytest
@@ -226,3 +228,95 @@ def test_phase_labels_from_the_env_info():
     assert [phase_label("clench", {"cycles": c, "partial_success": c > 0}) for c in (0, 1, 4, 5, 7)] == [0, 1, 4, 5, 5]
     with pytest.raises(KeyError, match="no phase label"):
         phase_label("libero_spatial", {})
+
+
+# ----------------------------------------------------------------------------------------------
+# the command
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture
+def tiny_task_checkpoint(tmp_path, tiny_config):
+    """A random tiny contextvla checkpoint that fits the built-in tasks (4-D actions, long prompts)."""
+    pytest.importorskip("mujoco")
+    cfg = tiny_config.replace(action_dim=4, max_text_len=100)
+    _policy(cfg).save_pretrained(tmp_path / "ckpt")
+    return tmp_path / "ckpt"
+
+
+def _cli(argv):
+    from contextvla.cli import main
+
+    return main(["inspect", *argv])
+
+
+SCHEMA_KEYS = {"policy", "task", "mode", "compress_layer", "num_layers", "num_frames", "frame_stride", "action_head",
+               "episodes", "seed", "every", "max_steps", "windows", "expert", "attention", "attention_queries",
+               "probe", "drop_eval"}
+
+
+def test_cli_end_to_end_writes_json_and_png(tiny_task_checkpoint, tmp_path, capsys):
+    from contextvla.inspect import inspect_checkpoint
+
+    out = tmp_path / "out"
+    argv = ["--policy", str(tiny_task_checkpoint), "--task", "pnp-twice", "--episodes", "2", "--max-steps", "10",
+            "--every", "3", "--out", str(out), "--no-progress"]
+    assert _cli(argv) == 0
+    printed = capsys.readouterr().out
+    assert "attention on m" in printed and "probe of the phase" in printed and "inspect.json" in printed
+    report = json.loads((out / "inspect.json").read_text())
+    assert set(report) == SCHEMA_KEYS
+    assert report["mode"] == "contextvla" and report["compress_layer"] == 2 and report["num_layers"] == 4
+    assert report["drop_eval"] is None
+    # 2 episodes x steps 0, 3, 6, 9; step 0 has no past frame (frame_stride 1)
+    assert report["windows"] == {"traced": 8, "without_past": 2, "with_past": 6}
+    assert sorted(report["attention"]) == ["2", "3"]
+    for heads in report["attention"].values():
+        assert sorted(heads) == ["0", "1"]
+        for row in heads.values():
+            for kind in ("current", "text", "action"):
+                assert 0.0 < row[kind] < 1.0 and 0.0 < row[f"uniform_{kind}"] < 1.0
+    pr = report["probe"]
+    assert set(pr["features"]) == {"m", "current_block_n", "current_last_block"}
+    assert pr["excluded_without_past"] == 2 and pr["split"] == {"train_episodes": [0], "test_episodes": [1]}
+    for r in pr["features"].values():
+        assert (r["n_train"], r["n_test"]) == (3, 3)
+        assert set(r) == {"accuracy", "balanced_accuracy", "majority", "majority_balanced", "n_train", "n_test"}
+    png = (out / "inspect.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    # deterministic for a given seed; another seed watches other episodes
+    again = inspect_checkpoint(tiny_task_checkpoint, "pnp-twice", episodes=2, max_steps=10, every=3, progress=False)
+    assert again == report
+    other = inspect_checkpoint(tiny_task_checkpoint, "pnp-twice", episodes=2, max_steps=10, every=3, seed=5,
+                               progress=False)
+    assert other["attention"] != report["attention"]
+
+
+@pytest.mark.parametrize("override, named", [({"mode": "single"}, "mode='single'"), ({"mode": "drop"}, "mode='drop'"),
+                                             ({"num_frames": 1}, "num_frames=1")])
+def test_refuses_a_checkpoint_without_a_context_token(tmp_path, tiny_config, capsys, override, named):
+    from contextvla.inspect import NoContextTokenError, inspect_checkpoint
+
+    _policy(tiny_config.replace(**override)).save_pretrained(tmp_path / "ckpt")
+    rc = _cli(["--policy", str(tmp_path / "ckpt"), "--task", "pnp-twice", "--out", str(tmp_path / "out"),
+               "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and named in err and "no context token" in err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(NoContextTokenError, match="no context token"):
+        inspect_checkpoint(tmp_path / "ckpt", "pnp-twice")
+    assert issubclass(NoContextTokenError, ValueError)
+
+
+def test_cli_drop_evaluation_on_the_same_seeds(tiny_task_checkpoint, tmp_path):
+    from contextvla.eval import mcnemar_exact_p
+
+    out = tmp_path / "out"
+    assert _cli(["--policy", str(tiny_task_checkpoint), "--task", "clench", "--episodes", "2", "--max-steps", "6",
+                 "--every", "3", "--eval-episodes", "2", "--eval-seed", "7", "--out", str(out), "--no-progress"]) == 0
+    d = json.loads((out / "inspect.json").read_text())["drop_eval"]
+    assert d["seeds"] == [7, 8] and d["episodes"] == 2
+    for arm, mode in (("as_is", "contextvla"), ("drop", "drop")):
+        assert d[arm]["success"]["n"] == 2 and len(d[arm]["successes"]) == 2
+        results = json.loads((out / "drop_eval" / d[arm]["results"]).read_text())
+        assert results["policy_info"]["mode"] == mode  # the override reached the evaluated policy
+        assert results["seeds"] == [7, 8] and results["policy_info"]["max_steps"] == 6
+    assert d["mcnemar_p"] == mcnemar_exact_p(d["as_is"]["successes"], d["drop"]["successes"])

@@ -17,6 +17,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("contextvla.sim.cli", "generate scripted demonstrations of a built-in task as a LeRobot v3 dataset"),
     "dataset": ("contextvla.data.cli", "inspect a LeRobot v3 dataset; declare its conventions (annotate)"),
     "eval": ("contextvla.eval.cli", "evaluate a checkpoint / expert / random policy on a task"),
+    "inspect": ("contextvla.inspect.cli", "what a contextvla checkpoint's context token carries (attention, "
+                                          "phase probe, success without it)"),
     "bench": ("contextvla.bench.cli", "latency, training and data-loader benchmarks (JSON output)"),
     "serve": ("contextvla.serve.cli", "serve a policy over websockets (openpi protocol)"),
     "export": ("contextvla.export", "write a plain policy directory from a checkpoint (--merge: fold LoRA in)"),
