@@ -133,7 +133,8 @@ def plot(report: Mapping[str, Any], path: str | Path) -> Path:
     for ax, kind in zip(axes.flat, ("current", "text", "action")):
         _attention_panel(ax, report, kind)
     _probe_panel(axes[1, 1], report)
-    title = (f"{report['task']}: what the context token m carries ({Path(str(report['policy'])).name}, "
+    name = "/".join(Path(str(report["policy"])).parts[-2:])  # e.g. runs/ctx/final -> ctx/final
+    title = (f"{report['task']}: what the context token m carries ({name}, "
              f"m in blocks {report['compress_layer']}..{report['num_layers'] - 1}, {report['episodes']} episodes)")
     d = report.get("drop_eval")
     if d:
