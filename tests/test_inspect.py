@@ -9,7 +9,6 @@ import torch
 from contextvla.backbones import blocks
 from contextvla.context import CONTEXT
 from contextvla.inspect.attention import (
-    ContextAttention,
     call_probabilities,
     context_column,
     record_blocks,
@@ -17,6 +16,7 @@ from contextvla.inspect.attention import (
     weighted_values,
 )
 from contextvla.inspect.probe import balanced_accuracy, evaluate_probe, fit_logistic, phase_label, probe
+from contextvla.inspect.rollout import new_accumulator
 from contextvla.inspect.trace import trace_window, window_features
 from contextvla.policy import ContextVLAPolicy
 from helpers import fixed_noise, random_batch
@@ -28,9 +28,7 @@ def _policy(cfg, seed=0):
 
 
 def _accumulate(policy, trace):
-    cfg = policy.config
-    acc = ContextAttention(cfg.num_layers, cfg.compress_layer, cfg.backbone.text.num_attention_heads,
-                           cfg.expert.num_attention_heads)
+    acc = new_accumulator(policy)
     acc.add(trace.prefix, trace.prefix_calls, trace.suffix_calls, trace.has_past)
     return acc
 
@@ -168,6 +166,38 @@ def test_contextvla_weights_run_as_drop_put_nothing_on_m(tiny_config):
             assert 1.0 / d["uniform_current"] == pytest.approx(1.0 / c["uniform_current"] - 1.0)
             assert 1.0 / d["uniform_text"] == pytest.approx(1.0 / c["uniform_text"] - 1.0)
     assert "m" not in window_features(t_drop, cfg.compress_layer, cfg.num_layers)
+
+
+@pytest.mark.parametrize("head", ["fast", "dit"])
+def test_other_action_heads(tmp_path, tiny_config, head):
+    """FAST decodes through the backbone's own blocks (recorded apart from the prefix); the DiT
+    cross-attends to the final features only, so it has no per-layer action attention."""
+    overrides = {"action_head": head}
+    if head == "fast":
+        from contextvla.tokenizers.fast import FASTTokenizer
+        from helpers import smooth_chunks
+
+        FASTTokenizer.fit(smooth_chunks(200), vocab_size=128, scale=10.0).save(tmp_path / "fast")
+        overrides.update(fast_tokenizer=str(tmp_path / "fast"), max_text_len=64, fast_max_decode_len=12)
+    cfg = tiny_config.replace(**overrides)
+    policy = _policy(cfg)
+    batch = random_batch(cfg, 2, with_actions=False)
+    trace = trace_window(policy, batch, noise=fixed_noise(cfg))
+    assert len(trace.prefix_calls) == cfg.compress_layer + cfg.num_layers  # the decoding is not in the prefix
+    summary = _accumulate(policy, trace).summary()
+    if head == "dit":
+        assert trace.suffix_calls == []
+        assert all(row["action"] is None and row["uniform_action"] is None
+                   for heads in summary.values() for row in heads.values())
+        return
+    assert len(trace.suffix_calls) > cfg.num_layers and {c.layer for c in trace.suffix_calls} == set(range(4))
+    for call in trace.suffix_calls:  # each decoding step attends to the prefix, earlier tokens and itself
+        probs = call_probabilities(call)
+        assert torch.all(probs[~call.mask[:, None].expand_as(probs)] == 0.0)
+        torch.testing.assert_close(blocks.finish(call.block, call.h, weighted_values(probs, call.values)), call.out,
+                                   rtol=0, atol=1e-5)
+        assert call.keys.shape[2] > len(trace.prefix.kinds)
+    assert all(0.0 < row["action"] < 1.0 for heads in summary.values() for row in heads.values())
 
 
 def test_hooks_are_removed_when_the_recorded_call_fails(tiny_config):
