@@ -69,8 +69,10 @@ def _diagnostic(regime: str, task: str, seed: int, plain: list[bool], masked: li
         d.update(success_m_masked=sum(masked), p_masked=mcnemar_exact_p(plain, masked))
     if insp:
         d["attention"] = _mean_mass(insp.get("attention") or {})
-        d["probe"] = {k: v.get("balanced_accuracy") for k, v in (insp.get("probe") or {}).items()
-                      if isinstance(v, dict) and "balanced_accuracy" in v}
+        feats = (insp.get("probe") or {}).get("features") or {}
+        d["probe"] = {k: v.get("balanced_accuracy") for k, v in feats.items() if isinstance(v, dict)}
+        if feats:
+            d["probe"]["majority"] = next(iter(feats.values())).get("majority_balanced")
     return d
 
 
@@ -222,10 +224,11 @@ def markdown(data: dict[str, Any], nums: dict[str, Any]) -> str:
         for d in sorted(data["diagnostics"], key=lambda d: (d["regime"], d["task"], d["seed"])):
             masked = f"{d['success_m_masked']}/{d['n']} ({_p(d['p_masked'])})" if "success_m_masked" in d else "-"
             att = d.get("attention") or {}
-            mass = (f"{att['action']:.3f} ({att.get('uniform_action', float('nan')):.3f})" if "action" in att else "-")
+            mass = (f"{att['action']:.3f} ({att['uniform_action']:.3f})" if "action" in att and "uniform_action" in att
+                    else "-")
             pr = d.get("probe") or {}
             probe = " / ".join(f"{pr[k]:.2f}" if pr.get(k) is not None else "-"
-                               for k in ("m", "current_n", "current_last", "majority"))
+                               for k in ("m", "current_block_n", "current_last_block", "majority"))
             lines.append(f"| {d['regime']} | {d['task']} | {d['seed']} | {d['success']}/{d['n']} | {masked} | {mass} "
                          f"| {probe} |")
         lines.append("")
