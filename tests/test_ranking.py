@@ -35,10 +35,10 @@ def test_train_runs_carry_the_regime_the_method_and_the_base(tmp_path):
     s = ranking.settings_from_args(_args(out=tmp_path))
     ft = ranking.train_run(s, ranking.Cell("finetune-deep", "clench", "contextvla", 1))
     cmd = train_command(ft, ft.preset, ft.steps)
-    assert ft.preset == "cpu-deep" and ft.steps == ranking.FINETUNE_STEPS
+    assert ft.preset == "cpu-deep" and ft.steps == ranking.STEPS == 1500
     assert f"init_from={tmp_path / 'base' / 'run' / 'final'}" in cmd and "seed=1" in cmd
     assert "policy.mode=contextvla" in cmd and "policy.num_frames=8" in cmd and "policy.compress_layer=2" in cmd
-    assert "optimizer.lr=3e-4" in cmd
+    assert not any(c.startswith(("optimizer.", "scheduler.")) for c in cmd)  # one recipe: only the init differs
     sc = ranking.train_run(s, ranking.Cell("scratch-demo", "clench", "drop", 0))
     cmd = train_command(sc, sc.preset, sc.steps)
     assert sc.preset == "cpu-demo" and sc.steps == 1500 and not any(c.startswith("init_from") for c in cmd)

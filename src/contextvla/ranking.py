@@ -2,7 +2,8 @@
 the paper's regime (a pretrained single-frame base fine-tuned per task, pi0's depth ratio) and
 beside it from scratch, with paired statistics whose unit of replication is the training seed.
 
-Regimes (:data:`REGIMES`, fixed before any run; nothing is tuned per method):
+Regimes (:data:`REGIMES`, fixed before any run; nothing is tuned per method, and every run uses the
+same recipe: ``cpu-demo``'s 1500 steps, batch 32, AdamW 1e-3 with warmup and cosine decay):
 
 - ``finetune-deep``: the ``deep`` policy (12 blocks, n = 2; pi0 has 18 and n = 2) fine-tuned with
   ``init_from`` from the **base**, a single-frame policy pretrained on a mixture of every built-in
@@ -76,14 +77,15 @@ class Base:
     generation_seed: int = 7  # not 0: the base's episodes are not the fine-tuning demonstrations
 
 
-FINETUNE_STEPS = 1000
-FINETUNE_OVERRIDES = ("optimizer.lr=3e-4", "scheduler.warmup_steps=100")
+# One recipe for every run (cpu-demo's: 1500 steps, batch 32, AdamW 1e-3, warmup 200, cosine to 5%): the
+# fine-tuned and the scratch runs of the deep policy differ in their initialization only.
+STEPS = 1500
 REGIMES: dict[str, Regime] = {
-    "finetune-deep": Regime("finetune-deep", "cpu-deep", FINETUNE_STEPS, True, ("single", "full", "contextvla", "drop"),
-                            FINETUNE_OVERRIDES, "deep policy (12 blocks, n=2) fine-tuned from the base"),
-    "scratch-deep": Regime("scratch-deep", "cpu-deep", 1500, False, ("contextvla", "drop"), (),
+    "finetune-deep": Regime("finetune-deep", "cpu-deep", STEPS, True, ("single", "full", "contextvla", "drop"), (),
+                            "deep policy (12 blocks, n=2) fine-tuned from the base"),
+    "scratch-deep": Regime("scratch-deep", "cpu-deep", STEPS, False, ("contextvla", "drop"), (),
                            "deep policy (12 blocks, n=2) from random init"),
-    "scratch-demo": Regime("scratch-demo", "cpu-demo", 1500, False, ("contextvla", "drop"), (),
+    "scratch-demo": Regime("scratch-demo", "cpu-demo", STEPS, False, ("contextvla", "drop"), (),
                            "demo policy (4 blocks, n=2) from random init"),
 }
 BASE = Base()
