@@ -261,7 +261,7 @@ def ensure_base(s: Settings) -> Path:
                                                      "batch_size=32", "overwrite=true"],
                        preset=b.preset, steps=b.steps)
         print(f"[base] training the single-frame base ({b.steps} steps, {b.preset})")
-        train_runs([run], preset=b.preset, steps=b.steps, extra=s.extra, jobs=1, threads_per_job=2,
+        train_runs([run], preset=b.preset, steps=b.steps, extra=s.extra, jobs=1, threads_per_job=1,
                    check_settings=True)
     for task in s.tasks:  # what the base does by itself, on the canonical tasks
         out = root / "eval" / task
