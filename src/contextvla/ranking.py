@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -271,6 +272,8 @@ def ensure_base(s: Settings) -> Path:
 
 
 def _evaluate(ckpt: Path, task: str, out: Path, s: Settings, name: str, policy_kwargs: dict | None = None) -> None:
+    import torch
+
     from .eval import compare
 
     staging = out.parent / f".{out.name}.new"
@@ -278,8 +281,13 @@ def _evaluate(ckpt: Path, task: str, out: Path, s: Settings, name: str, policy_k
         shutil.rmtree(staging)
     print(f"  eval {name} on {task}: {s.eval_episodes} episodes, seeds {s.eval_seeds[0]}..{s.eval_seeds[-1]}")
     kw = {"policy_kwargs": policy_kwargs} if policy_kwargs else {}
-    compare([str(ckpt)], task, episodes=s.eval_episodes, seed=s.eval_seeds[0], out_dir=staging, names=[name],
-            videos=0, workers=s.workers, progress=True, max_steps=EVAL_MAX_STEPS, **kw)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread, as every training job: two on busy cores spin in OpenMP (9x slower)
+    try:
+        compare([str(ckpt)], task, episodes=s.eval_episodes, seed=s.eval_seeds[0], out_dir=staging, names=[name],
+                videos=0, workers=s.workers, progress=True, max_steps=EVAL_MAX_STEPS, **kw)
+    finally:
+        torch.set_num_threads(threads)
     if out.exists():
         shutil.rmtree(out)
     (staging / name).rename(out)
@@ -304,7 +312,8 @@ def inspect_run(s: Settings, c: Cell) -> None:
 
 def run_inspect(cmd: list[str]) -> subprocess.CompletedProcess:
     """Run ``contextvla inspect`` in a process of its own (a separate function so tests can replace it)."""
-    return subprocess.run(cmd, capture_output=True, text=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.run(cmd, capture_output=True, text=True, env=env)
 
 
 def finish(s: Settings, c: Cell) -> None:
