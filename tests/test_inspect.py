@@ -350,3 +350,10 @@ def test_cli_drop_evaluation_on_the_same_seeds(tiny_task_checkpoint, tmp_path):
         assert results["policy_info"]["mode"] == mode  # the override reached the evaluated policy
         assert results["seeds"] == [7, 8] and results["policy_info"]["max_steps"] == 6
     assert d["mcnemar_p"] == mcnemar_exact_p(d["as_is"]["successes"], d["drop"]["successes"])
+
+
+def test_cue_place_label_is_the_cue_once_the_light_is_out():
+    from contextvla.inspect.probe import phase_label
+
+    assert phase_label("cue-place", {"cue_lit": True, "cue": 2, "partial_success": False}) is None
+    assert phase_label("cue-place", {"cue_lit": False, "cue": 2, "partial_success": True}) == 2

@@ -63,6 +63,7 @@ MOMENTS = [
     ("pnp-twice", "release_b", "release_a"),
     ("cover-stack", "release_near", "release_far"),
     ("clench", "opening", "opening"),
+    ("cue-place", "lift_cube", "release_pad_2"),  # seed 3's cue is pad 2
 ]
 
 
@@ -181,4 +182,26 @@ def test_clench_counts_cycles_only_while_the_arm_stays_put():
         results[name] = info
     assert results["cycle_in_place"]["success"] and not results["cycle_in_place"]["arm_moved"]
     assert results["random"]["arm_moved"] and not results["random"]["success"]
+    env.close()
+
+
+def test_cue_place_is_ambiguous_once_the_light_is_out():
+    """After the lift, the three cue values give the same frames and state, and three directions."""
+    env = make_env("cue-place")
+    expert = make_expert(env)
+    layout = {"cube_xy": [0.01, -0.08], "gripper_start": [0.1, -0.05, 0.12], "drop_xy": None}
+    firsts, lits = [], []
+    for cue in range(3):
+        opts = {**layout, "cue": cue, "drop_xy": [(-0.15, 0.0, 0.15)[cue], 0.08]}
+        rec = _run(env, expert, seed=0, options=opts, stop=lambda phase, _: phase.startswith("carry"))
+        firsts.append(rec[-1])
+        lits.append(next(r for r in rec if r[2] == "grasp_cube"))
+    for a, b in [(0, 1), (1, 2), (0, 2)]:
+        for cam in ("front", "wrist"):
+            assert _mad(firsts[a][0], firsts[b][0], cam) < 0.5, (a, b, cam)  # light out: the same frame
+        np.testing.assert_allclose(firsts[a][0]["observation.state"], firsts[b][0]["observation.state"], atol=1e-3)
+        assert _mad(lits[a][0], lits[b][0], "front") > 0.3  # while grasping, the lit pad differs
+    xs = [r[1][0] for r in firsts]
+    assert xs[0] < xs[1] - 0.002 and xs[2] > xs[1] + 0.002  # towards the left, the middle, the right pad
+    assert not firsts[0][3]["cue_lit"] and lits[0][3]["cue_lit"]
     env.close()

@@ -181,7 +181,7 @@ def mixture(tmp_path_factory):
 def test_mixture_dataset(mixture):
     s = read_summary(mixture)
     assert s["tasks"] == ALL_TASKS and s["task"] == ",".join(ALL_TASKS) and s["variants"] is True
-    assert s["episodes"] == 8 and s["episodes_per_task"] == {t: 2 for t in ALL_TASKS}
+    assert s["episodes"] == 2 * len(ALL_TASKS) and s["episodes_per_task"] == {t: 2 for t in ALL_TASKS}
     assert s["generation_seed"] == 3 and s["max_episode_steps"] == STEPS
     for t in ALL_TASKS:
         per = s["per_task"][t]
@@ -193,7 +193,7 @@ def test_mixture_dataset(mixture):
                 if task_episode_seed(3, t, k) in kept[t]]
     assert list(zip(s["episode_tasks"], s["episode_seeds"])) == expected
     ds = LeRobotDataset(mixture)
-    assert ds.meta.num_episodes == 8 and len(ds) == 8 * STEPS
+    assert ds.meta.num_episodes == 2 * len(ALL_TASKS) and len(ds) == 2 * len(ALL_TASKS) * STEPS
     # every episode's task string is its instruction: a paraphrase of its own task
     for ep, (name, seed) in enumerate(zip(s["episode_tasks"], s["episode_seeds"])):
         start, _ = ds.episode_bounds(ep)
@@ -223,12 +223,13 @@ def test_cli_all_tasks_and_bad_task(tmp_path, capsys):
                "--no-progress"])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "wrote 4 episodes (pnp-twice 1, cover-stack 1, clench 1, pick-place 1)" in printed and "variants" in printed
+    assert "wrote 5 episodes (pnp-twice 1, cover-stack 1, clench 1, pick-place 1, cue-place 1)" in printed
+    assert "variants" in printed
     assert read_summary(out)["variants"] is True
     assert main(["generate", "--task", "clench,stack", "--episodes", "1", "--out", str(tmp_path / "bad"),
                  "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "unknown task 'stack'; valid: pnp-twice, cover-stack, clench, pick-place, or 'all'" in err
+    assert "unknown task 'stack'; valid: pnp-twice, cover-stack, clench, pick-place, cue-place, or 'all'" in err
 
 
 def test_mixture_reads_as_multi_frame_windows_and_trains(mixture, tmp_path):

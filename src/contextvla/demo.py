@@ -47,6 +47,7 @@ TASKS = {
     "pick-place": DemoTask("carry_to_b", "A->B", "lifted"),
     "clench": DemoTask("opening", "5 cycles", "1 cycle"),  # the expert closed once; the policy opens
     "cover-stack": DemoTask("approach_far", "covered + stacked", "covered"),  # the cube is covered
+    "cue-place": DemoTask("lift_cube", "on the lit pad", "lifted"),  # grasped under the light; the policy lifts
 }
 RUNS = {"contextvla": ["policy.mode=contextvla"], "single": ["policy.mode=single"]}
 

@@ -1,6 +1,6 @@
 """Environments the harness can create by name: built-in tasks, LIBERO, and your own (``package.module:callable``).
 
-- ``pnp-twice``, ``cover-stack``, ``clench``, ``pick-place``: the built-in MuJoCo tasks
+- ``pnp-twice``, ``cover-stack``, ``clench``, ``pick-place``, ``cue-place``: the built-in MuJoCo tasks
   (:func:`contextvla.sim.make_env`). Created for checkpoints, they render only the cameras the
   policies read (:func:`cameras_for_policies`), so a policy trained on front-only demonstrations
   (``contextvla generate --cameras front``) is evaluated on a front-only env.

@@ -20,7 +20,7 @@ from pathlib import Path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, metavar="CKPT_DIR", help="a checkpoint directory (mode contextvla)")
-    p.add_argument("--task", required=True, help="built-in task: pnp-twice, clench, cover-stack, pick-place")
+    p.add_argument("--task", required=True, help="built-in task: pnp-twice, clench, cover-stack, pick-place, cue-place")
     p.add_argument("--episodes", type=int, default=20,
                    help="held-out expert episodes to watch (default 20; the probe trains on the first half)")
     p.add_argument("--seed", type=int, default=20000, help="episode i uses env seed SEED + i (default 20000)")

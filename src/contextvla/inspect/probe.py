@@ -22,7 +22,10 @@ the observation:
   count): classes 0..5. The expert cycles every 16 steps, so over a 120-step episode every count
   is visited for ~3 s of it and no class is sparse; counts above 5 would be the sparse ones, and
   whether 5 or 7 cycles are done changes nothing the policy must do;
-- ``pick-place``: the cube has been lifted (``partial_success``).
+- ``pick-place``: the cube has been lifted (``partial_success``);
+- ``cue-place``: the cued pad (``info["cue"]``: 0, 1, 2), only on steps after the light went out
+  (``info["cue_lit"]`` False): the fact the current frame no longer shows. Steps with the light on
+  have no label (:func:`phase_label` returns None) and are left out.
 """
 
 from __future__ import annotations
@@ -39,15 +42,18 @@ LABELS: dict[str, str] = {
     "cover-stack": "cube covered so far (info['partial_success']): 0 = not yet, 1 = covered",
     "clench": f"completed close-open cycles so far (info['cycles']), capped at {CLENCH_CAP}: classes 0..{CLENCH_CAP}",
     "pick-place": "cube lifted so far (info['partial_success']): 0 = not yet, 1 = lifted",
+    "cue-place": "the cued pad (info['cue']: 0, 1, 2), on steps after the light went out (info['cue_lit'] False)",
 }
 
 
-def phase_label(task: str, info: Mapping[str, Any]) -> int:
-    """The phase class of a step from the env's info (see the module docstring)."""
+def phase_label(task: str, info: Mapping[str, Any]) -> int | None:
+    """The phase class of a step from the env's info (see the module docstring); None: no label."""
     if task not in LABELS:
         raise KeyError(f"no phase label for task {task!r}; known: {', '.join(LABELS)}")
     if task == "clench":
         return min(int(info["cycles"]), CLENCH_CAP)
+    if task == "cue-place":
+        return None if info["cue_lit"] else int(info["cue"])
     return int(bool(info["partial_success"]))
 
 

@@ -45,6 +45,7 @@ class EpisodeInspection:
     steps_sampled: list[int] = field(default_factory=list)
     windows: int = 0
     windows_without_past: int = 0
+    windows_unlabelled: int = 0
     expert_success: bool = False
     expert_partial_success: bool = False
 
@@ -106,13 +107,16 @@ def inspect_episode(policy: Any, env: Any, expert: Any, task: str, episode: int,
             trace = trace_window(policy, batch)
             res.attention.add(trace.prefix, trace.prefix_calls, trace.suffix_calls, trace.has_past)
             res.windows += 1
-            if bool(trace.has_past[0]):
+            label = phase_label(key, info)
+            if not bool(trace.has_past[0]):
+                res.windows_without_past += 1
+            elif label is None:  # a step the task's label leaves out (cue-place: the light still on)
+                res.windows_unlabelled += 1
+            else:
                 for name, x in window_features(trace, cfg.compress_layer, cfg.num_layers).items():
                     res.features.setdefault(name, []).append(x[0].numpy())
-                res.labels.append(phase_label(key, info))
+                res.labels.append(label)
                 res.steps_sampled.append(t)
-            else:
-                res.windows_without_past += 1
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
         res.steps = t + 1
         if terminated or truncated:

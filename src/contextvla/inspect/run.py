@@ -28,6 +28,7 @@ Blocks and heads are string keys; every mean is None where nothing was measured:
         "split": {"train_episodes": [int], "test_episodes": [int]},
         "l2": float,
         "excluded_without_past": int,  # traced windows left out: no valid past frame, no m
+        "excluded_unlabelled": int,  # traced windows the task's label leaves out (cue-place: light still on)
         "features": {"m" | "current_block_n" | "current_last_block":
                      {"accuracy", "balanced_accuracy", "majority", "majority_balanced": float | None,
                       "n_train": int, "n_test": int}}
@@ -140,6 +141,7 @@ def inspect_checkpoint(checkpoint: str | Path, task: str, *, episodes: int = 20,
             "split": {"train_episodes": list(range(half)), "test_episodes": list(range(half, episodes))},
             "l2": l2,
             "excluded_without_past": without_past,
+            "excluded_unlabelled": sum(e.windows_unlabelled for e in eps),
             "features": probe(features, labels, ep_of, episodes, l2=l2),
         },
         "drop_eval": None,

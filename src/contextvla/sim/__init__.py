@@ -6,6 +6,7 @@
 | ``cover-stack``| cover the cube with the nearer cup, stack the other| cube covered        | 280   |
 | ``clench``    | close and open the gripper >= 5 times              | 1 cycle             | 120   |
 | ``pick-place``| cube A -> B once (Markovian control task)          | cube lifted         | 160   |
+| ``cue-place`` | cube to the pad that was lit until the lift        | cube lifted         | 160   |
 
 Each task module documents its randomisation, its ``reset(options=...)`` keys and the pairs of
 single-frame observations that are identical but need different actions. Shared conventions
@@ -39,7 +40,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from .base import ACTION_NAMES, CAMERAS, CONVENTIONS, STATE_NAMES, SimEnv
 from .clench import ClenchEnv
 from .cover_stack import CoverStackEnv
-from .experts import ClenchExpert, CoverStackExpert, PickPlaceExpert, PnPTwiceExpert, ScriptedExpert
+from .cue_place import CuePlaceEnv
+from .experts import ClenchExpert, CoverStackExpert, CuePlaceExpert, PickPlaceExpert, PnPTwiceExpert, ScriptedExpert
 from .pick_place import PickPlaceEnv
 from .pnp_twice import PnPTwiceEnv
 
@@ -48,12 +50,14 @@ TASKS: dict[str, type[SimEnv]] = {
     "cover-stack": CoverStackEnv,
     "clench": ClenchEnv,
     "pick-place": PickPlaceEnv,
+    "cue-place": CuePlaceEnv,
 }
 EXPERTS: dict[str, type[ScriptedExpert]] = {
     "pnp-twice": PnPTwiceExpert,
     "cover-stack": CoverStackExpert,
     "clench": ClenchExpert,
     "pick-place": PickPlaceExpert,
+    "cue-place": CuePlaceExpert,
 }
 
 

@@ -141,6 +141,17 @@ class PnPTwiceExpert(_CubeExpert):
         yield from self.hold()
 
 
+class CuePlaceExpert(_CubeExpert):
+    """Fetch the cube, carry it to the pad that was lit (``task_params["cue"]``), place it, hold."""
+
+    def plan(self) -> Iterator[np.ndarray]:
+        p = self.env.task_params
+        yield from self.move((*self.cube_xy(), HOVER_Z), OPEN, phase="approach", settle=SETTLE_STEPS)
+        yield from self.pick("cube")
+        yield from self.place(p["drop_xy"], f"pad_{p['cue']}", HOVER_Z)
+        yield from self.hold()
+
+
 # ---------------------------------------------------------------------- cover-stack
 CUP_GRASP_DZ = 0.035  # ee above a cup's rim when grasping it (palm 1 cm above the cup's top)
 CS_CARRY_Z = 0.135  # ee height for every move between sites (a carried cup's rim at 10 cm)

@@ -70,6 +70,13 @@ PARAPHRASES: dict[str, tuple[str, ...]] = {
         "cover the cube using the cup next to it, then put the remaining cup on top",
         "place the nearer cup over the cube, then stack the far cup onto it",
     ),
+    "cue-place": (
+        "pick up the cube and put it on the pad that was lit",
+        "place the cube on the pad that lit up",
+        "put the cube onto the pad that was highlighted at the start",
+        "take the cube to the pad that was glowing and set it down there",
+        "move the cube to the pad that was lit before you picked it up",
+    ),
     "pick-place": (
         "pick up the cube from the red plate and place it on the blue plate",
         "put the cube that is on the red plate onto the blue plate",
