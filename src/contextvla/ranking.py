@@ -46,8 +46,11 @@ from typing import Any
 
 from .experiments import TrainRun, TrainRunError, evaluated, read_json, train_command
 
-TASKS = ("pnp-twice", "clench", "cover-stack")  # the memory tasks of the grid (pick-place: Markovian control)
-BASE_TASKS = ("pnp-twice", "clench", "cover-stack", "pick-place")  # the base's pretraining mixture
+# The memory tasks of the grid: the phase of the task (pnp-twice), a count (clench), a cue seen before
+# (cue-place). cover-stack is left out: no policy learnt to cover the cube (docs/results.md), so it
+# ranks nothing; pick-place is the Markovian control. The base is pretrained on all five.
+TASKS = ("pnp-twice", "clench", "cue-place")
+BASE_TASKS = ("pnp-twice", "clench", "cover-stack", "pick-place", "cue-place")
 EVAL_SEED = 10_000
 FRAMES, N = 8, 2
 DEMOS = 120  # demonstrations per fine-tuning task (generation seed 0), as in `reproduce`
