@@ -175,6 +175,28 @@ def test_train_runs_parallel_resumable_and_checked(tmp_path, fake_trainer):
         train_runs(runs, preset="tiny", steps=4, common=["seed=0"], extra=["optimizer.lr=1"], check_settings=True)
 
 
+def test_train_runs_continue_an_interrupted_run_from_its_checkpoint(tmp_path, fake_trainer):
+    """A run killed after a checkpoint is relaunched with --resume (same command only); its time adds up."""
+    launched, _, _ = fake_trainer
+    runs = [TrainRun(n, tmp_path / "data", tmp_path / n, [f"policy.mode={n}"]) for n in ("cut", "other", "fresh")]
+    cmds = {r.name: experiments.train_command(r, "tiny", 3) for r in runs}
+    for name, cmd in (("cut", cmds["cut"]), ("other", cmds["other"][:-1] + ["policy.mode=changed"])):
+        ckpt = tmp_path / name / "checkpoints" / "step_00000002"
+        ckpt.mkdir(parents=True)
+        (ckpt / "trainer_state.json").write_text("{}")
+        (tmp_path / name / "train.log").write_text("first segment\n")
+        (tmp_path / name / experiments.LAUNCH_NAME).write_text(json.dumps({"command": cmd[4:], "seconds": 100.0}))
+    timings = train_runs(runs, preset="tiny", steps=3, jobs=2, check_settings=True)
+    by_run = {Path(next(a for a in x["cmd"] if a.startswith("output_dir="))).name: x["cmd"] for x in launched}
+    assert by_run["cut"][-1] == "--resume" and by_run["cut"][:-1] == cmds["cut"]
+    assert "--resume" not in by_run["other"] and "--resume" not in by_run["fresh"]  # other command / no checkpoint
+    assert timings["cut"] > 100 and timings["other"] < 100
+    assert (tmp_path / "cut" / "train.log").read_text().startswith("first segment")  # appended, not replaced
+    assert not (tmp_path / "other" / "train.log").read_text().startswith("first segment")
+    saved = json.loads((tmp_path / "cut" / "train_time.json").read_text())
+    assert saved["overrides"] == cmds["cut"][4:]  # the recorded settings never include --resume
+
+
 def test_train_runs_failure_names_the_run_and_stops_the_others(tmp_path, fake_trainer):
     *_, monkeypatch = fake_trainer
     real = experiments.launch

@@ -3,8 +3,9 @@
 - :class:`TrainRun` + :func:`train_runs`: training runs as ``python -m contextvla train``
   subprocesses, at most ``jobs`` at once (``threads_per_job`` CPU threads each), with one tqdm bar
   per running run read from its ``metrics.jsonl``. A run whose ``final/model.safetensors`` exists
-  is skipped (its train time is read back from the json saved next to it), so an interrupted
-  experiment resumes; a failing run raises :class:`TrainRunError` with its name and log tail.
+  is skipped (its train time is read back from the json saved next to it); a run interrupted after
+  a checkpoint, launched again with the same command, continues from it (``--resume``), so an
+  interrupted experiment resumes; a failing run raises :class:`TrainRunError` with its name and log tail.
 - :func:`rate_cell`: the ``k/n (rate%, CI lo-hi)`` cell of a success-rate summary.
 - :func:`plot_training_curves`: the loss curves of several runs in one PNG.
 """
@@ -64,6 +65,23 @@ def is_trained(run_dir: Path) -> bool:
     return (Path(run_dir) / "final" / "model.safetensors").is_file()
 
 
+LAUNCH_NAME = "train_launch.json"  # the command of the run in progress and its wall seconds so far
+
+
+def resumable(run_dir: Path, cmd: list[str]) -> float | None:
+    """Wall seconds already spent, when an unfinished run with this command left a checkpoint."""
+    saved = read_json(Path(run_dir) / LAUNCH_NAME)
+    ckpts = Path(run_dir) / "checkpoints"
+    has_ckpt = ckpts.is_dir() and any((p / "trainer_state.json").is_file() for p in ckpts.iterdir())
+    if saved.get("command") == cmd[4:] and has_ckpt:
+        return float(saved.get("seconds", 0.0))
+    return None
+
+
+def _record_launch(run_dir: Path, cmd: list[str], seconds: float) -> None:
+    (Path(run_dir) / LAUNCH_NAME).write_text(json.dumps({"command": cmd[4:], "seconds": seconds}))
+
+
 def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Sequence[str] = (),
                extra: Sequence[str] = (), jobs: int = 2, threads_per_job: int | None = 1,
                log_name: str = "train.log", time_name: str = "train_time.json",
@@ -104,29 +122,35 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
         env.update(OMP_NUM_THREADS=str(threads_per_job), MKL_NUM_THREADS=str(threads_per_job))
     jobs = max(1, int(jobs))
     total = tqdm(total=len(queue), desc="training runs", unit="run", position=jobs) if len(queue) > jobs else None
-    running: dict[str, tuple[TrainRun, list[str], subprocess.Popen, float, Any, Any, int]] = {}
+    running: dict[str, tuple[TrainRun, list[str], subprocess.Popen, float, Any, Any, int, float]] = {}
     free_slots = list(range(jobs))
     try:
         while queue or running:
             while queue and free_slots:
                 run, cmd = queue.pop(0)
                 run.run_dir.mkdir(parents=True, exist_ok=True)
-                log = open(run.run_dir / log_name, "w")  # noqa: SIM115 (closed when the run ends)
+                before = resumable(run.run_dir, cmd)
+                log = open(run.run_dir / log_name, "a" if before is not None else "w")  # noqa: SIM115 (closed at the end)
+                if before is not None:
+                    print(f"  {run.name}: continuing from its latest checkpoint in {run.run_dir}")
+                _record_launch(run.run_dir, cmd, before or 0.0)
                 slot = free_slots.pop(0)
                 bar = tqdm(total=run.steps or steps, desc=f"train {run.name:<10}", position=slot, unit="step")
-                running[run.name] = (run, cmd, launch(cmd, log, env), time.perf_counter(), log, bar, slot)
+                proc = launch(cmd + (["--resume"] if before is not None else []), log, env)
+                running[run.name] = (run, cmd, proc, time.perf_counter(), log, bar, slot, before or 0.0)
             time.sleep(POLL_S)
             for name in list(running):
-                run, cmd, proc, t0, log, bar, slot = running[name]
+                run, cmd, proc, t0, log, bar, slot, before = running[name]
                 bar.n = last_step(run.run_dir)
                 bar.refresh()
                 if proc.poll() is None:
+                    _record_launch(run.run_dir, cmd, before + time.perf_counter() - t0)
                     continue
                 log.close()
                 if proc.returncode != 0:
                     tail = (run.run_dir / log_name).read_text()[-2000:]
                     raise TrainRunError(f"training {name} failed (exit {proc.returncode}); log tail:\n{tail}")
-                timings[name] = time.perf_counter() - t0
+                timings[name] = before + time.perf_counter() - t0
                 record: dict[str, Any] = {"seconds": timings[name]}
                 if check_settings:
                     record["overrides"] = cmd[4:]
@@ -141,7 +165,7 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
                 if on_finish is not None:
                     on_finish(run)
     finally:
-        for _run, _cmd, proc, _t0, log, bar, _slot in running.values():  # after a failure: stop the others
+        for _run, _cmd, proc, _t0, log, bar, _slot, _before in running.values():  # after a failure: stop the others
             if proc.poll() is None:
                 proc.terminate()
                 proc.wait()

@@ -27,7 +27,8 @@ Order and resume: the base first, then seed-major (every cell's seed 0 before an
 fine-tuned regime first within a seed, so an interrupted grid holds whole seeds. A run is done
 when its evaluation (and, for contextvla, its inspection) is on disk with these settings; its
 checkpoint may be gone (the small records are what the repository keeps), so a later session with
-the same frozen checkout resumes from the records alone. ``--jobs`` training processes run side by
+the same frozen checkout resumes from the records alone; a run cut mid-training continues from its
+last checkpoint (every 250 steps). ``--jobs`` training processes run side by
 side (1 thread each); a finished run is evaluated at once on the core it frees.
 """
 
@@ -209,7 +210,7 @@ def base_checkpoint(s: Settings) -> Path:
 def train_run(s: Settings, c: Cell) -> TrainRun:
     r = REGIMES[c.regime]
     overrides = [*r.overrides, *method_overrides(c.method), f"seed={c.seed}", "batch_size=32", "overwrite=true",
-                 "checkpoint.every=1000000"]  # only final/: the grid keeps no intermediate checkpoints
+                 "checkpoint.every=250", "checkpoint.keep_last=1"]  # a cut run continues from its last 250 steps
     if r.from_base:
         overrides.append(f"init_from={base_checkpoint(s)}")
     return TrainRun(c.key, s.out / "data" / c.task, run_dir(s, c), overrides, preset=r.preset, steps=r.steps)
