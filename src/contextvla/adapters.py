@@ -78,7 +78,7 @@ def part_module(policy: nn.Module, part: str) -> nn.Module:
     if part == "backbone":
         return policy.backbone.language_model
     if part == "expert":
-        expert = getattr(policy.head, "expert", None)
+        expert = policy.head.lora_module()
         if expert is None:
             raise AdapterError(f"lora.expert: the {policy.config.action_head!r} head has no action expert; set "
                                "lora.expert.enabled=false")

@@ -1,7 +1,8 @@
 """Typed configuration for ContextVLA policies, and the named presets.
 
 Everything here is plain data: dataclasses that round-trip through JSON (``to_dict`` /
-``from_dict``). Nothing in this module imports the rest of the package.
+``from_dict``). Of the rest of the package this module reads only the torch-free registries of
+heads and backbones (``heads.HEADS``, ``backbones.BACKBONES``), which say which names are valid.
 """
 
 from __future__ import annotations
@@ -12,9 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .backbones import BACKBONES, VISION_MEMORY
+from .heads import HEADS
+
 MODES = ("single", "full", "full_causal", "contextvla", "drop", "mem")  # attention rules per mode: context.BLOCK_RULES
-BACKBONE_FAMILIES = ("paligemma", "qwen2_5_vl")
-ACTION_HEADS = ("flow", "fast", "dit")
 NORM_MODES = ("mean_std", "quantile", "identity")
 NORM_STYLES = ("openpi", "lerobot")
 FAST_FALLBACKS = ("hold", "zeros", "raise")
@@ -76,8 +78,9 @@ class BackboneConfig:
 
     def problems(self) -> list[str]:
         """What is wrong with the backbone fields (empty if nothing)."""
-        if self.family not in BACKBONE_FAMILIES:
-            return [f"backbone.family={self.family!r} is not one of {BACKBONE_FAMILIES}"]
+        problem = BACKBONES.problem(self.family)
+        if problem:
+            return [problem]
         if self.vision_pool < 1:
             return [f"backbone.vision_pool={self.vision_pool} must be >= 1"]
         if self.family != "qwen2_5_vl":
@@ -235,8 +238,9 @@ class ContextVLAConfig:
 
         if self.mode not in MODES:
             bad(f"mode={self.mode!r} is not one of {MODES}")
-        if self.action_head not in ACTION_HEADS:
-            bad(f"action_head={self.action_head!r} is not one of {ACTION_HEADS}")
+        problem = HEADS.problem(self.action_head)
+        if problem:
+            bad(problem)
         if self.num_frames < 1:
             bad(f"num_frames={self.num_frames} must be >= 1")
         if self.frame_stride < 1:
@@ -292,10 +296,12 @@ class ContextVLAConfig:
             bad(f"mem_temporal_every={self.mem_temporal_every!r} must be an int >= 1")
         if self.mode != "mem":
             return
-        if self.backbone.family != "paligemma":
-            bad(f"mode='mem' needs a SigLIP vision tower (backbone.family='paligemma'), got "
-                f"backbone.family={self.backbone.family!r}: Qwen2.5-VL's ViT (window attention over merged "
-                "patches, 2-D RoPE) has no space-time layers here; use mode='contextvla' on Qwen2.5-VL")
+        family = self.backbone.family
+        if family in BACKBONES and not BACKBONES.has_trait(family, VISION_MEMORY):
+            having = " or ".join(f"backbone.family={f!r}" for f in BACKBONES.with_trait(VISION_MEMORY))
+            bad(f"mode={self.mode!r} needs a SigLIP vision tower ({having}), got backbone.family={family!r}: its "
+                "vision tower has no space-time layers here (Qwen2.5-VL's ViT: window attention over merged "
+                "patches, 2-D RoPE); use mode='contextvla' there")
         layers = self.backbone.vision.num_hidden_layers
         if self.mem_temporal_every > layers:
             bad(f"mem_temporal_every={self.mem_temporal_every} exceeds the vision tower's {layers} layers: no layer "

@@ -81,11 +81,11 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
+from .backbones.base import NATIVE_ATTENTION, VLMBackbone
 from .config import MODES, ContextVLAConfig
 
 CONTEXT, VISUAL, TEXT = 0, 1, 2
 NATIVE, CAUSAL = "native", "causal"
-NATIVE_ATTENTION = ("bidirectional", "causal")  # what a backbone may declare as its own prefix rule
 
 BLOCK_RULES: dict[str, tuple[str, str]] = {
     # mode          blocks < n   blocks >= n
@@ -105,12 +105,9 @@ def block_rule(cfg: ContextVLAConfig, layer: int) -> str:
     return below if layer < cfg.compress_layer else above
 
 
-def native_attention(backbone: nn.Module) -> str:
-    rule = getattr(backbone, "native_attention", None)
-    if rule not in NATIVE_ATTENTION:
-        raise ValueError(f"{type(backbone).__name__}.native_attention={rule!r}: a backbone must declare its own "
-                         f"prefix attention, one of {NATIVE_ATTENTION}")
-    return rule
+def native_attention(backbone: VLMBackbone) -> str:
+    """The backbone's own prefix rule (declared by its class: ``VLMBackbone.native_attention``)."""
+    return backbone.native_attention
 
 
 def past_is_cacheable(cfg: ContextVLAConfig, native: str) -> bool:
@@ -282,7 +279,7 @@ def encode_current(backbone: nn.Module, cfg: ContextVLAConfig, past: PastCache |
     pos = torch.cat([backbone.visual_positions(b, start, n_vis, h.device),
                      backbone.text_positions(start + n_vis, text_valid)], dim=-1)
     toks = _current_tokens(cfg, n_vis, text_valid)
-    return _run(backbone, cfg, h, pos, toks, past, 0, _next_position(backbone, start + n_vis, text_valid), checkpoint)
+    return _run(backbone, cfg, h, pos, toks, past, 0, backbone.next_position(start + n_vis, text_valid), checkpoint)
 
 
 def encode_joint(backbone: nn.Module, cfg: ContextVLAConfig, embeds: torch.Tensor, frame_pad: torch.Tensor,
@@ -302,14 +299,8 @@ def encode_joint(backbone: nn.Module, cfg: ContextVLAConfig, embeds: torch.Tenso
     pos = torch.cat([backbone.visual_positions(b, 0, t * n_tok, h.device),
                      backbone.text_positions(start + n_tok, text_valid)], dim=-1)
     toks = _past_tokens(cfg, frame_pad[:, :-1]) + _current_tokens(cfg, n_tok, text_valid)
-    return _run(backbone, cfg, h, pos, toks, None, n_past, _next_position(backbone, start + n_tok, text_valid),
+    return _run(backbone, cfg, h, pos, toks, None, n_past, backbone.next_position(start + n_tok, text_valid),
                 checkpoint)
-
-
-def _next_position(backbone: nn.Module, text_start: int, text_valid: torch.Tensor) -> torch.Tensor:
-    if hasattr(backbone, "next_position"):  # e.g. Qwen2.5-VL: text positions do not follow the slots 1:1
-        return backbone.next_position(text_start, text_valid)
-    return text_start + text_valid.long().sum(dim=1)
 
 
 def _run(backbone: nn.Module, cfg: ContextVLAConfig, h: torch.Tensor, pos: torch.Tensor, toks: Tokens,
@@ -397,18 +388,11 @@ def encode(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, fra
 # ----------------------------------------------------------------------------------------------
 # mode="mem": MEM-style video memory in the vision tower (camera views are independent videos)
 # ----------------------------------------------------------------------------------------------
-def _memory_tower(backbone: nn.Module) -> nn.Module:
-    if not all(hasattr(backbone, f) for f in ("memory_features", "memory_past", "memory_current")):
-        raise ValueError(f"mode='mem' needs a backbone with a SigLIP vision tower (PaliGemma); "
-                         f"{type(backbone).__name__} has no space-time vision layers")
-    return backbone
-
-
 def memory_features(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor) -> torch.Tensor:
     """(B, T, V, 3, H, W) in [0, 1] -> (B, T, V*P, Dv): each frame through the vision layers before the
     first space-time layer (window-independent: computed once per frame)."""
     b, t, v = images.shape[:3]
-    feats = _memory_tower(backbone).memory_features(images.flatten(0, 2), cfg.mem_temporal_layers)
+    feats = backbone.memory_features(images.flatten(0, 2), cfg.mem_temporal_layers)
     return feats.reshape(b, t, v * feats.shape[1], feats.shape[2])
 
 
@@ -426,7 +410,7 @@ def memory_past(backbone: nn.Module, cfg: ContextVLAConfig, feats: torch.Tensor,
     feats: (B, T-1, V*P, Dv) ``memory_features`` of the past frames; past_pad: (B, T-1) bool."""
     views = len(cfg.cameras)
     pad = past_pad.repeat_interleave(views, dim=0)
-    return _memory_tower(backbone).memory_past(_per_view(feats, views), pad, cfg.mem_temporal_layers, checkpoint)
+    return backbone.memory_past(_per_view(feats, views), pad, cfg.mem_temporal_layers, checkpoint)
 
 
 def memory_current(backbone: nn.Module, cfg: ContextVLAConfig, past, feat: torch.Tensor,
@@ -434,7 +418,7 @@ def memory_current(backbone: nn.Module, cfg: ContextVLAConfig, past, feat: torch
     """(B, V*P, Dv) current-frame features -> (B, V*P, D) image tokens, attending to ``past`` (None: no history)."""
     views = len(cfg.cameras)
     b = feat.shape[0]
-    tokens = _memory_tower(backbone).memory_current(_per_view(feat, views), past, cfg.mem_temporal_layers, checkpoint)
+    tokens = backbone.memory_current(_per_view(feat, views), past, cfg.mem_temporal_layers, checkpoint)
     return tokens.reshape(b, views * tokens.shape[1], tokens.shape[2])
 
 

@@ -44,8 +44,7 @@ class ContextVLAPolicy(nn.Module):
         self.config = config
         self.backbone = build_backbone(config, load_pretrained=load_backbone_weights)
         self.head = build_head(config)
-        if hasattr(self.head, "attach"):  # e.g. the DiT head truncates and freezes the backbone
-            self.head.attach(self.backbone)
+        self.head.attach(self.backbone)  # e.g. the DiT head truncates and freezes the backbone
         self.normalizer = Normalizer(config.normalization, stats,
                                      dims={STATE_KEY: config.state_dim, ACTION_KEY: config.action_dim},
                                      style=config.normalization_style)
@@ -121,7 +120,7 @@ class ContextVLAPolicy(nn.Module):
         ids, valid = tokenize_prompts(self.tokenizer, self.head.prompts(list(tasks), state), cfg.max_text_len)
         return {"images": torch.stack(views, dim=2), "frame_pad": pads.to(device), "state": state,
                 "text_ids": ids.to(device), "text_valid": valid.to(device),
-                "head_inputs": {k: batch[k] for k in getattr(self.head, "batch_keys", ()) if k in batch}}
+                "head_inputs": {k: batch[k] for k in self.head.batch_keys if k in batch}}
 
     def fit_image_size(self, key: str, img: torch.Tensor) -> torch.Tensor:
         """Float images (..., 3, H, W) in [0, 1] at the configured size: unchanged if they are, fitted
@@ -204,7 +203,7 @@ class ContextVLAPolicy(nn.Module):
                **head_inputs: Any) -> torch.Tensor:
         """Head output for a computed prefix, un-normalized to (B, H, action_dim).
         ``head_inputs``: the head's ``batch_keys`` entries (e.g. the DiT's ``embodiment_id``)."""
-        if hold_action is not None and getattr(self.head, "uses_hold", False):
+        if hold_action is not None and self.head.uses_hold:
             hold = torch.as_tensor(hold_action, dtype=torch.float32, device=state.device)
             head_inputs["hold"] = self.normalizer.normalize(ACTION_KEY, hold)
         if rtc is not None:
@@ -216,10 +215,7 @@ class ContextVLAPolicy(nn.Module):
 
     def rtc_guide(self, rtc: RTCInputs, batch: int, device: torch.device):
         """Check ``rtc`` against this policy and build the head's guide (normalized target + weights)."""
-        if not getattr(self.head, "supports_rtc", False):
-            why = getattr(self.head, "rtc_unsupported", "the head has no flow to guide")
-            raise ValueError(f"real-time chunking (rtc=...) is not available for action_head="
-                             f"{self.config.action_head!r}: {why}")
+        self.head.require_rtc()
         cfg = self.config
         return make_guide(rtc, batch=batch, horizon=cfg.action_horizon, action_dim=cfg.action_dim,
                           max_action_dim=cfg.max_action_dim, device=device,
@@ -279,8 +275,7 @@ class ContextVLAPolicy(nn.Module):
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.config.to_json(d / CONFIG_NAME)
-        if hasattr(self.head, "save_assets"):  # e.g. the FAST tokenizer
-            self.head.save_assets(d)
+        self.head.save_assets(d)  # e.g. the FAST tokenizer
         if self.normalizer.stats:
             (d / STATS_NAME).write_text(json.dumps(self.normalizer.stats, indent=2) + "\n")
         return d

@@ -431,7 +431,7 @@ def _finish(policy, ckpt: _Checkpoint, plan: _Plan, report: LoadReport, dtype, f
     rule = FP32_RULES[fp32_rule]
     for alias_key, canon_key in plan.tied_checks:
         if not torch.equal(ckpt.get(alias_key), ckpt.get(canon_key)):
-            if "lm_head" not in alias_key or _reads_lm_head(policy.config):
+            if "lm_head" not in alias_key or policy.head.reads_lm_head:
                 why = f"; its {policy.config.action_head!r} head reads lm_head" if "lm_head" in alias_key else ""
                 raise ValueError(f"{alias_key} and {canon_key} differ, but the policy ties them (one tensor){why}")
             report.notes.append(f"{alias_key} differs from {canon_key} (an untied checkpoint, e.g. LeRobot >= 0.6); "
@@ -457,11 +457,6 @@ def _finish(policy, ckpt: _Checkpoint, plan: _Plan, report: LoadReport, dtype, f
         report.notes.append("skipped entries keep their fresh initialisation")
     policy.load_report = report
     return policy
-
-
-def _reads_lm_head(cfg: ContextVLAConfig) -> bool:
-    """pi0-FAST decodes with the backbone's ``lm_head``; the flow and DiT heads never read it."""
-    return cfg.action_head == "fast"
 
 
 def _retie(policy: nn.Module, aliases: dict[str, str]) -> None:

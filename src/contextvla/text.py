@@ -36,6 +36,11 @@ class _BuiltinPrompt:
     def prompt_ids(self, task: str) -> list[int]:
         return [self.bos_id] + self.encode(task.strip()) + self.encode("\n")
 
+    @property
+    def special_ids(self) -> set[int]:
+        """Ids that are no text (pad, eos, bos)."""
+        return {self.pad_id, self.eos_id, self.bos_id}
+
 
 class ByteTokenizer(_BuiltinPrompt):
     pad_id, eos_id, bos_id = 0, 1, 2
@@ -79,6 +84,12 @@ class HFTokenizer:
 
     def decode(self, ids: Sequence[int]) -> str:
         return self._tok.decode(list(ids))
+
+    @property
+    def special_ids(self) -> set[int]:
+        """The tokenizer's special token ids (``all_special_ids``), bos / eos / pad included."""
+        ids = set(self._tok.all_special_ids or [])
+        return ids | {i for i in (self.pad_id, self.eos_id, self.bos_id) if i is not None}
 
     def prompt_ids(self, task: str) -> list[int]:
         """LeRobot's pi0 prompt: ``task + "\\n"`` in one call, with the tokenizer's special tokens."""

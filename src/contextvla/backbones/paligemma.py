@@ -21,7 +21,7 @@ import torch
 from transformers import PaliGemmaConfig as HFPaliGemmaConfig
 from transformers import PaliGemmaForConditionalGeneration
 
-from ..config import BackboneConfig
+from ..config import BackboneConfig, ContextVLAConfig
 from . import siglip_memory
 from .base import VLMBackbone
 
@@ -61,7 +61,14 @@ def hf_config(cfg: BackboneConfig, image_size: int) -> HFPaliGemmaConfig:
 
 
 class PaliGemmaBackbone(VLMBackbone):
+    name = "paligemma"
     native_attention = "bidirectional"  # PaliGemma's prefix-LM: images and text see each other (pi0: all prefix ar=0)
+    supports_memory = True  # SigLIP with MEM's space-time layers (siglip_memory.py)
+
+    @classmethod
+    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> "PaliGemmaBackbone":
+        return cls(cfg.backbone, cfg.image_size[0], load_pretrained=load_pretrained)
+
     def __init__(self, cfg: BackboneConfig, image_size: int, load_pretrained: bool = True):
         super().__init__()
         self.cfg = cfg

@@ -44,7 +44,7 @@ from torch import nn
 from transformers import Qwen2_5_VLConfig as HFQwen2_5_VLConfig
 from transformers import Qwen2_5_VLForConditionalGeneration
 
-from ..config import BackboneConfig
+from ..config import BackboneConfig, ContextVLAConfig
 from .base import VLMBackbone
 
 # Qwen2VLImageProcessor's defaults (OpenAI CLIP statistics).
@@ -112,7 +112,12 @@ def hf_config(cfg: BackboneConfig) -> HFQwen2_5_VLConfig:
 class Qwen25VLBackbone(VLMBackbone):
     """``vlm``: the wrapped ``Qwen2_5_VLForConditionalGeneration`` (parameter names ``backbone.vlm.*``)."""
 
+    name = "qwen2_5_vl"
     native_attention = "causal"  # a decoder-only LM: every token sees the tokens before it (images included)
+
+    @classmethod
+    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> "Qwen25VLBackbone":
+        return cls(cfg.backbone, cfg.image_size, load_pretrained=load_pretrained)
 
     def __init__(self, cfg: BackboneConfig, image_size: int | tuple[int, int], load_pretrained: bool = True):
         super().__init__()

@@ -41,11 +41,11 @@ def simulated_delay_policy(policy: Any, strategy: str, delay_steps: int):
     """``policy`` (a ContextVLAPolicy or a StreamingPolicy) behind a deterministic simulated delay."""
     from ..inference.realtime import RealTimeRunner
     from ..inference.streaming import StreamingPolicy
+    from ..policy import ContextVLAPolicy
 
     if isinstance(policy, RealTimeRunner):
         raise ValueError("the policy is already a RealTimeRunner: pass the checkpoint policy itself")
-    if not isinstance(policy, StreamingPolicy) and not (hasattr(policy, "predict_action_chunk")
-                                                        and hasattr(policy, "head")):
+    if not isinstance(policy, (StreamingPolicy, ContextVLAPolicy)):
         raise ValueError(f"strategy {strategy!r} needs a checkpoint policy (ContextVLAPolicy or StreamingPolicy), "
                          f"got {type(policy).__name__}")
     return RealTimeRunner(policy, strategy=strategy, delay_steps=int(delay_steps), threaded=False)

@@ -1,56 +1,64 @@
-"""Action decoders. Each consumes the ``context.Prefix`` and exposes the same four methods:
+"""Action decoders behind one interface, ``heads.base.ActionHead`` (its docstring lists the
+capabilities a head declares), found by name in the registry ``HEADS``:
 
-- ``prompts(tasks, state) -> list[str]``: the text the backbone reads (pi0: the instruction;
-  pi0-FAST also writes the discretized state into it);
-- ``loss(backbone, prefix, state, actions, mask, noise=None, t=None, checkpoint=False)``;
-- ``predict(backbone, prefix, state, noise=None) -> (B, H, max_action_dim)`` normalized actions.
+- ``"flow"``: pi0's action expert, flow matching (``flow.py``);
+- ``"fast"``: pi0-FAST, actions as FAST tokens decoded by the backbone (``fast.py``);
+- ``"dit"``: a GR00T-N1.5-style DiT cross-attending to the VLM features (``dit.py``).
 
-Optional hooks the policy calls when a head defines them:
+``HEADS`` validates ``ContextVLAConfig.action_head``, ``build_head`` constructs the head and
+``checkpoint_overrides`` finds the head's assets in a checkpoint directory. Adding a head: a class
+deriving from ``ActionHead`` with ``name = "<key>"``, and one entry here (docs/CONTRACTS.md).
 
-- ``attach(backbone)``: once, after construction (DiT: truncate to L blocks and freeze);
-- ``batch_keys``: batch entries passed on to ``loss`` / ``predict`` as keyword arguments when
-  present (DiT: ``embodiment_id``);
-- ``save_assets(directory)``: files saved next to the weights (FAST: its tokenizer), found again
-  by ``checkpoint_overrides``;
-- ``reset()``: a new episode (FAST: forget the action held on a failed decode);
-- ``supports_rtc``: ``predict`` takes ``guide=`` (real-time chunking, ``rtc.py``: flow and DiT);
-  a head without it says why in ``rtc_unsupported`` (FAST).
-
-Heads: ``flow`` (pi0, ``flow.py``), ``fast`` (pi0-FAST, ``fast.py``), ``dit`` (GR00T N1.5 style, ``dit.py``).
+This module stays torch-free (``contextvla.config`` imports ``HEADS``): the head modules are
+imported when a head is built.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from torch import nn
+from ..registry import Registry
 
-from ..config import ContextVLAConfig
-
-
-def build_head(cfg: ContextVLAConfig) -> nn.Module:
-    if cfg.action_head == "flow":
-        from .flow import FlowHead
-
-        return FlowHead(cfg)
-    if cfg.action_head == "fast":
-        from .fast import FASTHead
-
-        return FASTHead(cfg)
-    if cfg.action_head == "dit":
-        from .dit import DiTHead
-
-        return DiTHead(cfg)
-    raise ValueError(f"action_head={cfg.action_head!r} is not available (known: 'flow', 'fast', 'dit')")
+if TYPE_CHECKING:
+    from ..config import ContextVLAConfig
+    from .base import ActionHead
 
 
-def checkpoint_overrides(cfg: ContextVLAConfig, directory: Path) -> dict[str, Any]:
+def _check(registry: Registry, name: str, cls: type) -> None:
+    from .base import ActionHead
+
+    if not (isinstance(cls, type) and issubclass(cls, ActionHead)):
+        raise TypeError(f"action_head={name!r}: {cls!r} is not an ActionHead (contextvla.heads.base)")
+    if cls.name != name:
+        raise TypeError(f"action_head={name!r}: {cls.__name__}.name is {cls.name!r}")
+
+
+HEADS = Registry("action_head", {
+    "flow": "contextvla.heads.flow:FlowHead",
+    "fast": "contextvla.heads.fast:FASTHead",
+    "dit": "contextvla.heads.dit:DiTHead",
+}, check=_check)
+
+
+def head_class(name: str) -> type[ActionHead]:
+    """The ``ActionHead`` subclass registered as ``name`` (a ``ValueError`` naming the known ones if none)."""
+    return HEADS.get(name)
+
+
+def build_head(cfg: ContextVLAConfig) -> ActionHead:
+    return head_class(cfg.action_head)(cfg)
+
+
+def checkpoint_overrides(cfg: ContextVLAConfig, directory: str | Path) -> dict[str, Any]:
     """Config fields that must point into a checkpoint directory to rebuild its head
     (FAST: the tokenizer copy written by ``save_assets``)."""
-    if cfg.action_head == "fast":
-        from .fast import TOKENIZER_DIR
+    return head_class(cfg.action_head).checkpoint_overrides(cfg, Path(directory))
 
-        if (Path(directory) / TOKENIZER_DIR).is_dir():
-            return {"fast_tokenizer": str(Path(directory) / TOKENIZER_DIR)}
-    return {}
+
+def __getattr__(name: str) -> Any:  # ``from contextvla.heads import ActionHead`` (imports torch)
+    if name == "ActionHead":
+        from .base import ActionHead
+
+        return ActionHead
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -46,6 +46,7 @@ from torch import nn
 from ..config import ContextVLAConfig
 from ..context import Prefix
 from . import rtc
+from .base import ActionHead
 
 log = logging.getLogger(__name__)
 TIME_FEATURES = 256
@@ -157,13 +158,13 @@ class DiTBlock(nn.Module):
         return x + self.ff(self.norm2(x))
 
 
-class DiTHead(nn.Module):
-    batch_keys: tuple[str, ...] = ("embodiment_id",)
+class DiTHead(ActionHead):
+    name = "dit"
+    batch_keys = ("embodiment_id",)
     supports_rtc = True
 
     def __init__(self, cfg: ContextVLAConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         w, heads, cats = cfg.dit_hidden_size, cfg.dit_num_heads, cfg.dit_num_embodiments
         vl = cfg.backbone.text.hidden_size
         self.vl_norm = nn.LayerNorm(vl)
@@ -188,10 +189,7 @@ class DiTHead(nn.Module):
         if len(backbone.layers) < keep:
             raise ValueError(f"backbone has {len(backbone.layers)} blocks, dit_backbone_layers={keep}")
         if len(backbone.layers) > keep:
-            if hasattr(backbone, "truncate"):
-                backbone.truncate(keep)
-            else:
-                backbone.language_model.layers = backbone.language_model.layers[:keep]
+            backbone.truncate(keep)
             if len(backbone.layers) != keep:
                 raise RuntimeError(f"could not truncate the backbone to {keep} blocks")
         if self.cfg.dit_freeze_backbone:

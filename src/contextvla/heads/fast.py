@@ -64,6 +64,7 @@ from ..config import ContextVLAConfig
 from ..context import Prefix, run_suffix
 from ..text import ByteTokenizer, make_tokenizer
 from ..tokenizers.fast import FASTDecodeError, FASTTokenizer
+from .base import ActionHead
 
 log = logging.getLogger(__name__)
 
@@ -76,19 +77,20 @@ def discretize_state(state: torch.Tensor, bins: int = 256) -> torch.Tensor:
     return torch.clamp(torch.floor((state.float() + 1.0) * (bins / 2.0)), 0, bins - 1).long()
 
 
-class FASTHead(nn.Module):
+class FASTHead(ActionHead):
     """The pi0-FAST decoder. Holds no weights of its own: it uses the backbone's embeddings,
     layers and ``lm_head``."""
 
-    batch_keys: tuple[str, ...] = ()
+    name = "fast"
     supports_rtc = False
     rtc_unsupported = ("FAST tokens are DCT coefficients of the whole chunk (frequency-major), so the committed "
                        "first actions are not a token prefix that decoding could be conditioned on; use the "
                        "'naive' switch for asynchronous execution")
+    uses_hold = True  # the policy passes ``hold`` (the last executed action) for the "hold" fallback
+    reads_lm_head = True
 
     def __init__(self, cfg: ContextVLAConfig, fast_tokenizer: FASTTokenizer | None = None):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         if fast_tokenizer is None:
             if not cfg.fast_tokenizer:
                 raise ValueError("action_head='fast' needs fast_tokenizer=<directory of a fitted FAST tokenizer> "
@@ -112,7 +114,7 @@ class FASTHead(nn.Module):
         self.low_id = self.top_id - (self.fast.vocab_size - 1)  # backbone id of the last FAST token
         self._check_ids(text, vocab)
         # coefficients each FAST token stands for (constrained decoding)
-        lengths = [len(c) for c in self.fast._id_codes]
+        lengths = self.fast.token_lengths()
         self.register_buffer("_code_len", torch.tensor(lengths, dtype=torch.long), persistent=False)
         self.last_decode: dict[str, Any] | None = None
         self.decode_stats = {"chunks": 0, "failed": 0, "clipped": 0}
@@ -131,11 +133,7 @@ class FASTHead(nn.Module):
                     f"backbone vocab_size to >= {self.fast.vocab_size + self.cfg.fast_skip_tokens + text.vocab_size}, "
                     "lower fast_skip_tokens or fit a smaller FAST vocabulary")
             return
-        reserved = {self.end_id, self.eos_id, self.pad_id, *self.action_prefix_ids}
-        hf = getattr(text, "_tok", None)
-        reserved |= set(getattr(hf, "all_special_ids", []) or [])
-        if text.bos_id is not None:
-            reserved.add(int(text.bos_id))
+        reserved = {self.end_id, self.eos_id, self.pad_id, *self.action_prefix_ids} | text.special_ids
         hit = sorted(i for i in reserved if self.low_id <= i <= self.top_id)
         if hit:
             raise ValueError(f"FAST ids {rng} collide with special / marker token ids {hit[:8]} of tokenizer "
@@ -153,6 +151,17 @@ class FASTHead(nn.Module):
     def save_assets(self, directory) -> None:
         """The FAST tokenizer travels with the checkpoint (``<ckpt>/fast_tokenizer``)."""
         self.fast.save(Path(directory) / TOKENIZER_DIR)
+
+    @classmethod
+    def checkpoint_overrides(cls, cfg: ContextVLAConfig, directory) -> dict[str, Any]:
+        """A checkpoint's own tokenizer copy (``save_assets``) replaces the configured directory."""
+        if (Path(directory) / TOKENIZER_DIR).is_dir():
+            return {"fast_tokenizer": str(Path(directory) / TOKENIZER_DIR)}
+        return {}
+
+    def suffix_layers(self, backbone: nn.Module) -> nn.ModuleList:
+        """The backbone's own blocks decode the FAST tokens."""
+        return backbone.layers
 
     # ------------------------------------------------------------------------------------------
     # text
@@ -298,8 +307,6 @@ class FASTHead(nn.Module):
                         reason = str(e)
             reasons.append(reason)
         return chunks, ok, reasons
-
-    uses_hold = True  # the policy passes ``hold`` (the last executed action) for the "hold" fallback
 
     @torch.no_grad()
     def predict(self, backbone, prefix: Prefix, state: torch.Tensor, noise: torch.Tensor | None = None,

@@ -31,6 +31,7 @@ from ..config import ContextVLAConfig
 from ..backbones.blocks import as_blocks
 from ..context import Prefix, run_suffix
 from . import rtc
+from .base import ActionHead
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -52,12 +53,12 @@ def expert_config(cfg: ContextVLAConfig) -> HFGemmaConfig:
     )
 
 
-class FlowHead(nn.Module):
+class FlowHead(ActionHead):
+    name = "flow"
     supports_rtc = True
 
     def __init__(self, cfg: ContextVLAConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         w = cfg.expert.hidden_size
         self.expert = GemmaModel(expert_config(cfg))
         self.expert.embed_tokens = None  # the expert embeds nothing: its inputs are projections below
@@ -89,6 +90,13 @@ class FlowHead(nn.Module):
     def prompts(self, tasks: list[str], state: torch.Tensor) -> list[str]:
         """pi0 reads the bare instruction; the state enters as the expert's state token."""
         return list(tasks)
+
+    def suffix_layers(self, backbone: nn.Module) -> nn.ModuleList:
+        """The expert's blocks: block i attends to backbone block i's prefix keys/values."""
+        return self.expert.layers
+
+    def lora_module(self) -> nn.Module:
+        return self.expert
 
     def velocity(self, backbone, prefix: Prefix, state: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor,
                  checkpoint: bool = False) -> torch.Tensor:

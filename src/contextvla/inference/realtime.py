@@ -121,10 +121,8 @@ class RealTimeRunner:
         self.stream = StreamingPolicy(policy, background=background) if self._owns_stream else policy
         self.policy = self.stream.policy
         self.config = self.stream.config
-        head = self.policy.head
-        if strategy == "rtc" and not getattr(head, "supports_rtc", False):
-            raise ValueError(f"strategy 'rtc' is not available for action_head={self.config.action_head!r}: "
-                             f"{getattr(head, 'rtc_unsupported', 'the head has no flow to guide')}")
+        if strategy == "rtc":
+            self.policy.head.require_rtc("strategy 'rtc'")
         self.strategy = strategy
         self.delay_steps = None if delay_steps is None else int(delay_steps)
         self.execution_horizon = int(execution_horizon or self.config.n_action_steps)

@@ -360,7 +360,7 @@ class StreamingPolicy:
                     prepared = None  # prepared for a call at another step
             if prepared is None:
                 items, pads = self._history.window()
-        head_inputs = {k: obs[k] for k in getattr(self.policy.head, "batch_keys", ()) if k in obs}  # e.g. DiT's
+        head_inputs = {k: obs[k] for k in self.policy.head.batch_keys if k in obs}  # e.g. DiT's
         window = tuple(self._history.step_indices()) if self._uses_past else (frame.step,)  # what the call reads
         return ChunkJob(owner=self, step=frame.step, window=window, frame=frame,
                         items=items, pads=pads, prepared=prepared, state=state, ids=ids, valid=valid,

@@ -51,9 +51,8 @@ class EpisodeInspection:
 
 def new_accumulator(policy: Any) -> ContextAttention:
     cfg = policy.config
-    heads = policy.head.expert.config.num_attention_heads if cfg.action_head == "flow" else None
-    if cfg.action_head == "fast":
-        heads = cfg.backbone.text.num_attention_heads
+    layers = policy.head.suffix_layers(policy.backbone)  # the head's own attention over the prefix, if any
+    heads = None if layers is None else layers[0].self_attn.config.num_attention_heads
     return ContextAttention(cfg.num_layers, cfg.compress_layer, cfg.backbone.text.num_attention_heads, heads)
 
 

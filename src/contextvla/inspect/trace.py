@@ -41,12 +41,7 @@ class WindowTrace:
 
 def suffix_layers(policy: Any) -> nn.ModuleList | None:
     """The blocks an action head runs layer by layer against the prefix (None: the DiT's cross-attention)."""
-    head = policy.config.action_head
-    if head == "flow":
-        return policy.head.expert.layers
-    if head == "fast":
-        return policy.backbone.layers
-    return None
+    return policy.head.suffix_layers(policy.backbone)
 
 
 @torch.no_grad()

@@ -73,6 +73,6 @@ def parse_rtc(raw: Any, policy: Any) -> RTCInputs:
 
 def metadata(policy: Any) -> dict[str, Any]:
     head = policy.head
-    return {"supported": bool(getattr(head, "supports_rtc", False)), "fields": list(FIELDS),
+    return {"supported": head.supports_rtc, "fields": list(FIELDS),
             "default_max_guidance_weight": DEFAULT_MAX_GUIDANCE_WEIGHT, "default_schedule": "exp",
-            **({} if getattr(head, "supports_rtc", False) else {"reason": getattr(head, "rtc_unsupported", "")})}
+            **({} if head.supports_rtc else {"reason": head.rtc_unsupported})}

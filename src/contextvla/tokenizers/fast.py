@@ -170,6 +170,10 @@ class FASTTokenizer:
         """Upper bound on the L2 (and max-abs) round-trip error of one unclipped chunk."""
         return 0.5 / self.scale * float(np.sqrt(self.num_coefficients))
 
+    def token_lengths(self) -> list[int]:
+        """Coefficients each token id stands for (its BPE merge of coefficient codes), by id."""
+        return [len(c) for c in self._id_codes]
+
     def __repr__(self) -> str:
         return (
             f"FASTTokenizer(H={self.action_horizon}, D={self.action_dim}, scale={self.scale:g}, "

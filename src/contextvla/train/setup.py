@@ -260,9 +260,7 @@ def resolve_frozen_dtype(frozen_dtype: str, precision: str) -> str:
 def set_gradient_checkpointing(policy: nn.Module, enabled: bool) -> None:
     """Recompute the backbone, expert and vision blocks in the backward pass."""
     policy.gradient_checkpointing = bool(enabled)  # context.py's blocks and the head's suffix layers
-    vlm = getattr(policy.backbone, "vlm", None)
-    if vlm is None:
-        return
+    vlm = policy.backbone.vlm  # the Hugging Face model (VLMBackbone.vlm); the probes below are on its API
     # the vision encoder runs through its Hugging Face forward, which checkpoints its layers
     new = hasattr(vlm, "activation_checkpointing_enable")  # transformers >= 5.x
     if enabled:
