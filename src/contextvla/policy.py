@@ -20,19 +20,16 @@ import torch
 from safetensors.torch import load_model, save_model
 from torch import nn
 
-from . import context
+from . import context, inputs
 from .backbones import build_backbone
 from .config import ContextVLAConfig
 from .heads import build_head, checkpoint_overrides
 from .heads.rtc import RTCInputs, make_guide
 from .history import FrameHistory
-from .image_resize import resize_with_pad
+from .io_keys import ACTION_KEY, ACTION_PAD_KEY, IMAGE_KEY, IMAGE_PREFIX, STATE_KEY
 from .normalize import Normalizer, Stats
 from .text import make_tokenizer, tokenize_prompts
 
-IMAGE_KEY = "observation.images.{}"
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
 CONFIG_NAME, WEIGHTS_NAME, STATS_NAME = "config.json", "model.safetensors", "stats.json"
 
 
@@ -69,82 +66,42 @@ class ContextVLAPolicy(nn.Module):
         self.normalizer.to(self.device)
 
     def prepare_observation(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """Validate and convert a batch: images (B, T, V, 3, H, W), frame_pad (B, T), state (B, max_S), text."""
+        """Validate and convert a batch: images (B, T, V, 3, H, W), frame_pad (B, T), state (B, max_S), text
+        (the checks are ``contextvla.inputs``'s, shared with the streaming wrapper and the server)."""
         cfg = self.config
         # ``single`` reads only the current frame: it takes a 1-frame batch, or a num_frames batch
         # whose past frames it ignores (so one dataset can feed every mode).
         t_expected = cfg.num_frames
         first = next((torch.as_tensor(batch[IMAGE_KEY.format(c)]) for c in cfg.cameras if IMAGE_KEY.format(c) in batch), None)
-        if cfg.mode == "single" and first is not None and first.ndim == 5 and first.shape[1] == 1:
+        if cfg.input_frames == 1 and first is not None and first.ndim == 5 and first.shape[1] == 1:
             t_expected = 1
-        h, w = cfg.image_size
-        device = self.device
-        if "task" not in batch:
-            raise ValueError("batch has no 'task' (list[str], one instruction per sample)")
-        tasks = batch["task"]
-        if isinstance(tasks, str):
-            raise ValueError("batch['task'] must be a list of strings, got a single str")
+        tasks = inputs.tasks_of(batch)
         b = len(tasks)
-        views, pads = [], None
-        for cam in cfg.cameras:
-            key = IMAGE_KEY.format(cam)
-            if key not in batch:
-                have = sorted(k for k in batch if k.startswith("observation.images.") and not k.endswith("_is_pad"))
-                raise ValueError(f"batch is missing {key!r} (policy cameras {list(cfg.cameras)}; batch has {have})")
-            img = torch.as_tensor(batch[key])
-            expect = (b, t_expected, 3, h, w)
-            resizable = cfg.image_resize == "pad" and img.ndim == 5 and tuple(img.shape[:3]) == expect[:3]
-            if tuple(img.shape) != expect and not resizable:
-                raise ValueError(f"{key}: expected shape (B, T, C, H, W) = {expect}, got {tuple(img.shape)}"
-                                 + ("" if cfg.image_resize == "pad" else " (image_resize='pad' fits other sizes)"))
-            if img.dtype == torch.uint8:
-                img = img.float() / 255.0
-            elif not img.is_floating_point():
-                raise ValueError(f"{key}: expected float in [0, 1] or uint8, got {img.dtype}")
-            lo, hi = float(img.detach().min()), float(img.detach().max())
-            if not (lo >= 0.0 and hi <= 1.0):
-                raise ValueError(f"{key}: values must lie in [0, 1] (got min {lo:.3g}, max {hi:.3g}); "
-                                 "divide uint8 images by 255")
-            views.append(self.fit_image_size(key, img.to(device, torch.float32)))
-            pad = batch.get(key + "_is_pad")
-            pad = torch.zeros(b, t_expected, dtype=torch.bool) if pad is None else torch.as_tensor(pad).bool()
-            if tuple(pad.shape) != (b, t_expected):
-                raise ValueError(f"{key}_is_pad: expected shape (B, T) = {(b, t_expected)}, got {tuple(pad.shape)}")
-            if pads is not None and not torch.equal(pads, pad.cpu()):
-                raise ValueError(f"{key}_is_pad differs from {IMAGE_KEY.format(cfg.cameras[0])}_is_pad: all cameras "
-                                 "of a frame must be padded together")
-            pads = pad.cpu()
-        if bool(pads[:, -1].any()):
-            raise ValueError("the current (last) frame is marked as padding in *_is_pad")
-        state = self._vector(batch, STATE_KEY, b, cfg.state_dim, cfg.max_state_dim)
-        ids, valid = tokenize_prompts(self.tokenizer, self.head.prompts(list(tasks), state), cfg.max_text_len)
-        return {"images": torch.stack(views, dim=2), "frame_pad": pads.to(device), "state": state,
-                "text_ids": ids.to(device), "text_valid": valid.to(device),
-                "head_inputs": {k: batch[k] for k in self.head.batch_keys if k in batch}}
+        images, pads = inputs.window_images(batch, cfg, t_expected, b, self.device)
+        state = self.prepare_state(batch, b)
+        ids, valid = self.prompt_tokens(tasks, state)
+        return {"images": images, "frame_pad": pads.to(self.device), "state": state, "text_ids": ids, "text_valid": valid,
+                "head_inputs": self.head_inputs(batch)}
 
     def fit_image_size(self, key: str, img: torch.Tensor) -> torch.Tensor:
         """Float images (..., 3, H, W) in [0, 1] at the configured size: unchanged if they are, fitted
         with ``resize_with_pad`` under ``image_resize="pad"``, else a ``ValueError`` naming ``key``."""
-        h, w = self.config.image_size
-        if tuple(img.shape[-2:]) == (h, w):
-            return img
-        if self.config.image_resize != "pad":
-            raise ValueError(f"{key}: images are {tuple(img.shape[-2:])}, the policy takes {(h, w)} "
-                             "(image_resize='pad' fits other sizes)")
-        lead = img.shape[:-3]
-        return resize_with_pad(img.reshape(-1, *img.shape[-3:]), h, w).reshape(*lead, img.shape[-3], h, w)
+        return inputs.fit_image_size(key, img, self.config.image_size, self.config.image_resize)
 
-    def _vector(self, batch: Mapping[str, Any], key: str, b: int, dim: int, max_dim: int) -> torch.Tensor:
-        if key not in batch:
-            raise ValueError(f"batch is missing {key!r}")
-        x = torch.as_tensor(batch[key])
-        if tuple(x.shape) != (b, dim):
-            raise ValueError(f"{key}: expected shape (B, {key.split('.')[-1]}_dim) = {(b, dim)}, got {tuple(x.shape)}")
-        x = x.to(self.device, torch.float32)
-        if not torch.isfinite(x).all():
-            raise ValueError(f"{key} contains NaN or inf")
-        x = self.normalizer.normalize(key, x)
-        return torch.nn.functional.pad(x, (0, max_dim - dim))
+    def prepare_state(self, batch: Mapping[str, Any], b: int) -> torch.Tensor:
+        """``observation.state`` (B, state_dim), checked, normalized and zero-padded to (B, max_state_dim)."""
+        cfg = self.config
+        x = self.normalizer.normalize(STATE_KEY, inputs.vector(batch, STATE_KEY, b, cfg.state_dim, self.device))
+        return torch.nn.functional.pad(x, (0, cfg.max_state_dim - cfg.state_dim))
+
+    def prompt_tokens(self, tasks: list[str], state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The head's prompts (``head.prompts``) tokenized: ids (B, L) and validity (B, L) on the state's device."""
+        ids, valid = tokenize_prompts(self.tokenizer, self.head.prompts(list(tasks), state), self.config.max_text_len)
+        return ids.to(state.device), valid.to(state.device)
+
+    def head_inputs(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """The entries of ``batch`` the head reads besides the prefix (its declared ``batch_keys``)."""
+        return {k: batch[k] for k in self.head.batch_keys if k in batch}
 
     def prepare_actions(self, batch: Mapping[str, Any], b: int) -> tuple[torch.Tensor, torch.Tensor]:
         cfg = self.config
@@ -161,11 +118,11 @@ class ContextVLAPolicy(nn.Module):
         a = torch.nn.functional.pad(self.normalizer.normalize(ACTION_KEY, a), (0, cfg.max_action_dim - cfg.action_dim))
         mask = torch.zeros(b, cfg.action_horizon, cfg.max_action_dim, device=self.device)
         mask[..., : cfg.action_dim] = 1.0
-        pad = batch.get("action_is_pad")
+        pad = batch.get(ACTION_PAD_KEY)
         if pad is not None:
             pad = torch.as_tensor(pad).bool().to(self.device)
             if tuple(pad.shape) != (b, cfg.action_horizon):
-                raise ValueError(f"action_is_pad: expected shape {(b, cfg.action_horizon)}, got {tuple(pad.shape)}")
+                raise ValueError(f"{ACTION_PAD_KEY}: expected shape {(b, cfg.action_horizon)}, got {tuple(pad.shape)}")
             mask = mask * (~pad)[..., None]
         return a, mask
 
@@ -242,7 +199,7 @@ class ContextVLAPolicy(nn.Module):
             frames[key] = img
         self._history.push(frames)
         items, pads = self._history.window()
-        batch: dict[str, Any] = {k: v for k, v in obs.items() if not k.startswith("observation.images.")}
+        batch: dict[str, Any] = {k: v for k, v in obs.items() if not k.startswith(IMAGE_PREFIX)}
         b = next(iter(frames.values())).shape[0]
         for key in frames:
             batch[key] = torch.stack([it[key] for it in items], dim=1)

@@ -67,12 +67,13 @@ from safetensors import safe_open
 from torch import nn
 
 from .config import ContextVLAConfig
+from .io_keys import ACTION_KEY as ACTION
+from .io_keys import STATE_KEY as STATE
 from .pretrained_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
                               map_paligemma_key, map_pi0_key, paligemma_config_overrides, pi0_config_overrides,
                               reference_pi0_key, stats_dict)
 
 log = logging.getLogger(__name__)
-STATE, ACTION = "observation.state", "action"
 _DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
 _FILE_DTYPES = {"BF16": torch.bfloat16, "F32": torch.float32, "F16": torch.float16, "F64": torch.float64}
 _HUB_PATTERNS = ["*.json", "*.safetensors", "assets/**/norm_stats.json", "tokenizer*", "tokenizer/*", "*.model"]

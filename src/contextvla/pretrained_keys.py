@@ -69,8 +69,10 @@ from typing import Any, Callable
 import torch
 from safetensors import safe_open
 
+from .io_keys import ACTION_KEY as ACTION
+from .io_keys import STATE_KEY as STATE
+
 LEROBOT, OPENPI, PALIGEMMA = "lerobot", "openpi", "paligemma"
-STATE, ACTION = "observation.state", "action"
 _LEROBOT_MODES = {"MEAN_STD": "mean_std", "QUANTILES": "quantile", "IDENTITY": "identity"}
 PI0_ROOT = "paligemma_with_expert."
 HEAD_PROJECTIONS = ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")

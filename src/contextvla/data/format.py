@@ -23,6 +23,8 @@ from typing import Any, Mapping
 
 import pyarrow as pa
 
+from ..io_keys import ACTION_KEY, IMAGE_PREFIX, STATE_KEY  # noqa: F401  (re-exported: the keys, defined once)
+
 CODEBASE_VERSION = "v3.0"
 SUPPORTED_VERSIONS = ("v3.0",)
 
@@ -40,10 +42,6 @@ CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"
 EPISODES_PATH = EPISODES_DIR + "/" + CHUNK_FILE_PATTERN + ".parquet"
 DATA_PATH = DATA_DIR + "/" + CHUNK_FILE_PATTERN + ".parquet"
 VIDEO_PATH = VIDEO_DIR + "/{video_key}/" + CHUNK_FILE_PATTERN + ".mp4"
-
-IMAGE_PREFIX = "observation.images."
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
 
 # Columns every data file carries, appended after the user features (LeRobot's DEFAULT_FEATURES).
 DEFAULT_FEATURES: dict[str, dict[str, Any]] = {

@@ -12,9 +12,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-from .video import IMAGE_PREFIX
+from ..io_keys import IMAGE_PREFIX, STATE_KEY
 
-STATE_KEY = "observation.state"
 CONVENTION_KEYS = ("image_orientation", "gripper", "action_space", "fps")
 
 

@@ -26,8 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-IMAGE_PREFIX = "observation.images."
-STATE_KEY = "observation.state"
+from ..io_keys import IMAGE_PREFIX, STATE_KEY
 
 
 class RandomPolicy:

@@ -15,7 +15,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-IMAGE_PREFIX = "observation.images."
+from ..io_keys import IMAGE_PREFIX
 
 
 def _even(frame: np.ndarray) -> np.ndarray:

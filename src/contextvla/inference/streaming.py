@@ -60,13 +60,10 @@ from typing import Any, Callable, Mapping
 
 import torch
 
-from .. import context
+from .. import context, inputs
 from ..backbones.siglip_memory import TemporalCache
 from ..history import FrameHistory
-from ..text import tokenize_prompts
 
-IMAGE_KEY = "observation.images.{}"
-STATE_KEY = "observation.state"
 log = logging.getLogger(__name__)
 
 
@@ -266,37 +263,13 @@ class StreamingPolicy:
 
     def _push(self, obs: Mapping[str, Any]) -> _Frame:
         cfg = self.config
-        h, w = cfg.image_size
-        device = self.policy.device
-        views, b = [], None
-        for cam in cfg.cameras:
-            key = IMAGE_KEY.format(cam)
-            if key not in obs:
-                raise ValueError(f"observation is missing {key!r} (policy cameras {list(cfg.cameras)})")
-            img = torch.as_tensor(obs[key])
-            resizes = cfg.image_resize == "pad"  # a pi0 checkpoint fits other sizes, as the policy does
-            if img.ndim != 4 or img.shape[1] != 3 or (not resizes and tuple(img.shape[2:]) != (h, w)):
-                raise ValueError(f"{key}: expected one frame per sample (B, C, H, W) = (B, 3, {h}, {w}), "
-                                 f"got {tuple(img.shape)}")
-            if b is None:
-                b = img.shape[0]
-            elif img.shape[0] != b:
-                raise ValueError(f"{key}: batch size {img.shape[0]} differs from the other cameras' ({b})")
-            if img.dtype == torch.uint8:
-                img = img.float() / 255.0
-            elif not img.is_floating_point():
-                raise ValueError(f"{key}: expected float in [0, 1] or uint8, got {img.dtype}")
-            else:
-                lo, hi = float(img.detach().min()), float(img.detach().max())
-                if not (lo >= 0.0 and hi <= 1.0):
-                    raise ValueError(f"{key}: values must lie in [0, 1] (got min {lo:.3g}, max {hi:.3g}); "
-                                     "divide uint8 images by 255")
-            views.append(self.policy.fit_image_size(key, img.to(device, torch.float32)))
+        pixels = inputs.frame_images(obs, cfg, self.policy.device)  # (B, V, 3, H, W)
+        b = pixels.shape[0]
         if self._batch_size is None:
             self._batch_size = b
         elif b != self._batch_size:
             raise ValueError(f"batch size changed from {self._batch_size} to {b} within an episode (call reset())")
-        frame = _Frame(step=self._history.steps, pixels=torch.stack(views, dim=1))
+        frame = _Frame(step=self._history.steps, pixels=pixels)
         self._history.push(frame)
         if self._uses_past:
             self._by_step[frame.step] = frame
@@ -360,7 +333,7 @@ class StreamingPolicy:
                     prepared = None  # prepared for a call at another step
             if prepared is None:
                 items, pads = self._history.window()
-        head_inputs = {k: obs[k] for k in self.policy.head.batch_keys if k in obs}  # e.g. DiT's
+        head_inputs = self.policy.head_inputs(obs)  # e.g. the DiT's embodiment_id
         window = tuple(self._history.step_indices()) if self._uses_past else (frame.step,)  # what the call reads
         return ChunkJob(owner=self, step=frame.step, window=window, frame=frame,
                         items=items, pads=pads, prepared=prepared, state=state, ids=ids, valid=valid,
@@ -405,17 +378,10 @@ class StreamingPolicy:
         return chunk
 
     def _text_and_state(self, obs: Mapping[str, Any], b: int):
-        policy, cfg = self.policy, self.config
-        if "task" not in obs:
-            raise ValueError("observation has no 'task' (list[str], one instruction per sample)")
-        tasks = obs["task"]
-        if isinstance(tasks, str):
-            raise ValueError("observation['task'] must be a list of strings, got a single str")
-        if len(tasks) != b:
-            raise ValueError(f"observation['task'] has {len(tasks)} entries for a batch of {b} frames")
-        state = policy._vector(obs, STATE_KEY, b, cfg.state_dim, cfg.max_state_dim)
-        ids, valid = tokenize_prompts(policy.tokenizer, policy.head.prompts(list(tasks), state), cfg.max_text_len)
-        return state, ids.to(state.device), valid.to(state.device)
+        tasks = inputs.tasks_of(obs, "observation", b)
+        state = self.policy.prepare_state(obs, b)
+        ids, valid = self.policy.prompt_tokens(tasks, state)
+        return state, ids, valid
 
     def _encode_past(self, items: list[_Frame], pads: list[bool]) -> Any:
         """The next call's past: a ``context.PastCache`` (VLM blocks), or for mode="mem" the vision

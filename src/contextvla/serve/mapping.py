@@ -66,10 +66,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-IMAGE_KEY = "observation.images.{}"
-STATE_KEY = "observation.state"
+from ..inputs import check_pad_flags
+from ..io_keys import IMAGE_KEY, PAD_SUFFIX, STATE_KEY
+
 CONTROL_KEYS = ("reset", "infer", "frame_index", "rtc")
-PAD_SUFFIX = "_is_pad"
 
 
 class ObservationError(ValueError):
@@ -289,7 +289,7 @@ def convert_observation(obs: Mapping[str, Any], mapping: ObservationMapping, *, 
     """
     spec = ImageSpec(image_size[0], image_size[1], frames)
     batch: dict[str, Any] = {}
-    pads: dict[str, torch.Tensor] = {}
+    pads: dict[str, torch.Tensor] = {}  # incoming pad key -> (T,) (the key the client sent, in messages)
     for cam in mapping.cameras:
         src = mapping.camera_sources(obs, cam)
         img = convert_image(obs[src], src, spec)
@@ -305,16 +305,10 @@ def convert_observation(obs: Mapping[str, Any], mapping: ObservationMapping, *, 
                 pad = torch.from_numpy(p.astype(bool))
             else:
                 pad = torch.zeros(frames, dtype=torch.bool)
-            if bool(pad[-1]):
-                raise ObservationError(f"{pad_key}: the current (last) frame is marked as padding")
-            pads[cam] = pad
-    if frames is not None:
-        first = next(iter(pads.values()))
-        for cam, pad in pads.items():
-            if not torch.equal(pad, first):
-                raise ObservationError(f"the _is_pad flags of cameras {mapping.cameras[0]!r} and {cam!r} differ: all "
-                                       "cameras of a frame must be padded together")
-        for cam, pad in pads.items():
+            pads[pad_key] = pad
+    if frames is not None:  # the policy's own rules (contextvla.inputs), before anything touches the episode
+        pad = check_pad_flags(pads, error=ObservationError)
+        for cam in mapping.cameras:
             batch[IMAGE_KEY.format(cam) + PAD_SUFFIX] = pad[None]
     for alt in mapping.state:
         if all(k in obs for k in alt):

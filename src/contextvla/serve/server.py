@@ -88,8 +88,9 @@ import numpy as np
 import torch
 
 from ..history import FrameHistory
+from ..io_keys import IMAGE_KEY
 from . import rtc as rtc_field
-from .mapping import CONTROL_KEYS, IMAGE_KEY, ObservationError, ObservationMapping, convert_observation, flatten
+from .mapping import CONTROL_KEYS, ObservationError, ObservationMapping, convert_observation, flatten
 from .wire import packb, unpackb
 
 logger = logging.getLogger("contextvla.serve")
