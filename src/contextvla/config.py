@@ -1,8 +1,9 @@
 """Typed configuration for ContextVLA policies, and the named presets.
 
 Everything here is plain data: dataclasses that round-trip through JSON (``to_dict`` /
-``from_dict``). Of the rest of the package this module reads only the torch-free registries of
-heads and backbones (``heads.HEADS``, ``backbones.BACKBONES``), which say which names are valid.
+``from_dict``). Of the rest of the package this module reads only torch-free tables: the mode
+table (``modes.MODES``) and the registries of heads and backbones (``heads.HEADS``,
+``backbones.BACKBONES``), which say which names are valid.
 """
 
 from __future__ import annotations
@@ -15,8 +16,10 @@ from typing import Any
 
 from .backbones import BACKBONES, VISION_MEMORY
 from .heads import HEADS
+from .modes import MODE_NAMES as MODES
+from .modes import MODES as MODE_TABLE
+from .modes import TO_N
 
-MODES = ("single", "full", "full_causal", "contextvla", "drop", "mem")  # attention rules per mode: context.BLOCK_RULES
 NORM_MODES = ("mean_std", "quantile", "identity")
 NORM_STYLES = ("openpi", "lerobot")
 FAST_FALLBACKS = ("hold", "zeros", "raise")
@@ -200,19 +203,20 @@ class ContextVLAConfig:
         return self.backbone.text.num_hidden_layers
 
     @property
+    def mode_spec(self):
+        """This mode's entry of the mode table (``modes.Mode``: rules, depth of the past, context token)."""
+        return MODE_TABLE[self.mode]
+
+    @property
     def past_layers(self) -> int:
         """How many backbone blocks the past frames go through (0 when there are none)."""
-        if self.mode in ("single", "mem") or self.num_frames == 1:  # mem: the history stays in the vision tower
-            return 0
-        if self.mode in ("full", "full_causal"):
-            return self.num_layers
-        return self.compress_layer
+        return self.mode_spec.past_layers(self.num_frames, self.compress_layer, self.num_layers)
 
     @property
     def uses_memory(self) -> bool:
         """True when the past frames go through the vision tower's space-time layers (``mode="mem"``
         with a history); the VLM then sees the current frame only, as in ``single``."""
-        return self.mode == "mem" and self.num_frames > 1
+        return self.mode_spec.vision_memory and self.num_frames > 1
 
     @property
     def mem_temporal_layers(self) -> list[int]:
@@ -225,7 +229,7 @@ class ContextVLAConfig:
     @property
     def input_frames(self) -> int:
         """Frames a batch must carry per camera (``single`` only ever looks at the current one)."""
-        return 1 if self.mode == "single" else self.num_frames
+        return self.num_frames if self.mode_spec.reads_history else 1
 
     @property
     def tokens_per_view(self) -> int:
@@ -236,8 +240,8 @@ class ContextVLAConfig:
         def bad(msg: str) -> None:
             raise ValueError(f"ContextVLAConfig: {msg}")
 
-        if self.mode not in MODES:
-            bad(f"mode={self.mode!r} is not one of {MODES}")
+        if self.mode not in MODE_TABLE:
+            bad(f"mode={self.mode!r} is not one of {tuple(MODE_TABLE)}")
         problem = HEADS.problem(self.action_head)
         if problem:
             bad(problem)
@@ -247,7 +251,7 @@ class ContextVLAConfig:
             bad(f"frame_stride={self.frame_stride} must be >= 1")
         self._validate_heads(bad)
         self._validate_memory(bad)
-        if self.mode in ("contextvla", "drop") and not 1 <= self.compress_layer < self.num_layers:
+        if self.mode_spec.past == TO_N and not 1 <= self.compress_layer < self.num_layers:
             bad(
                 f"compress_layer={self.compress_layer} must be in [1, {self.num_layers - 1}] "
                 f"(the backbone has {self.num_layers} blocks)"
@@ -294,7 +298,7 @@ class ContextVLAConfig:
         """The mode="mem" fields (``mem_temporal_every`` >= 1 whatever the mode, so a saved config stays valid)."""
         if not isinstance(self.mem_temporal_every, int) or self.mem_temporal_every < 1:
             bad(f"mem_temporal_every={self.mem_temporal_every!r} must be an int >= 1")
-        if self.mode != "mem":
+        if not self.mode_spec.vision_memory:
             return
         family = self.backbone.family
         if family in BACKBONES and not BACKBONES.has_trait(family, VISION_MEMORY):

@@ -11,8 +11,10 @@ Token layout (k+1 = T frames, V camera views, P tokens per view, L text tokens):
 
 Attention rules
 ---------------
-Which keys a token may see is decided per block by one of two rules (``BLOCK_RULES`` below says
-which rule each mode uses in blocks < n and in blocks >= n; ``attention_mask`` implements them):
+Which keys a token may see is decided per block by one of two rules (the mode table,
+``modes.MODES``, says which rule each mode uses in blocks < n and in blocks >= n, how far the past
+goes and whether ``m`` is kept; ``BLOCK_RULES`` below is its rule columns; ``attention_mask``
+implements the rules):
 
 - ``native``: the backbone's own prefix attention, declared by the adapter as
   ``backbone.native_attention``: ``"bidirectional"`` for PaliGemma / pi0 (every valid prefix token
@@ -29,7 +31,8 @@ Everywhere: padded tokens (history frames flagged ``<camera>_is_pad``, padded te
 token with no valid past) are never attended to, and every token may attend to itself (so no
 attention row is empty).
 
-``BLOCK_RULES`` (mode: rule in blocks < n, rule in blocks >= n)::
+``BLOCK_RULES`` (mode: rule in blocks < n, rule in blocks >= n; the data is ``modes.MODES``, kept
+torch-free there so that the config reads it too)::
 
     single       native  native   only [current frame, text]: exactly the backbone (pi0 for pi0 weights)
     full         native  native   all frames in every block: what a user feeding T frames to the VLM gets
@@ -65,6 +68,14 @@ training, uncached inference and the streaming cache, so they cannot disagree. O
 on PaliGemma) every frame, the current one and the text go through the blocks as one sequence
 (``encode_joint``); tests check the split against ``encode_joint`` for every cacheable mode.
 
+Which of these a call runs is decided once, by ``plan`` (``modes.plan``: the paths ``current``,
+``split``, ``joint``, ``memory``), and carried out in four stages that every caller runs in the
+same order, each with its own caching or timing around them (``encode`` for training and uncached
+inference, ``inference.StreamingPolicy``, ``bench latency``): ``embed_window`` (each frame's vision
+work), ``prepare_past`` (what can be computed before the current frame: a ``PastCache`` or the
+vision tower's ``TemporalCache``), ``current_tokens`` (the current frame's image tokens) and
+``encode_call`` (the VLM blocks over the current frame and the text).
+
 Position ids: every token keeps ONE position for all layers. Visual slot of (frame f, view v,
 patch p) is ``(f * V + v) * P + p``; text follows the current frame; ``m`` takes the slot just
 before the current frame (the last past slot). RoPE only sees position differences, so after
@@ -76,33 +87,41 @@ positions are identical in training, prefill and decoding because they are all c
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import torch
 from torch import nn
 
+from . import modes
 from .backbones.base import NATIVE_ATTENTION, VLMBackbone
-from .config import MODES, ContextVLAConfig
+from .config import ContextVLAConfig
+from .modes import CAUSAL, CURRENT, JOINT, MEMORY, NATIVE, SPLIT, Plan
 
 CONTEXT, VISUAL, TEXT = 0, 1, 2
-NATIVE, CAUSAL = "native", "causal"
 
-BLOCK_RULES: dict[str, tuple[str, str]] = {
-    # mode          blocks < n   blocks >= n
-    "single":      (NATIVE,      NATIVE),
-    "full":        (NATIVE,      NATIVE),
-    "full_causal": (CAUSAL,      CAUSAL),
-    "contextvla":  (CAUSAL,      NATIVE),
-    "drop":        (CAUSAL,      NATIVE),
-    "mem":         (NATIVE,      NATIVE),  # no past frame enters the VLM (past_layers = 0): it is single's
-}
-assert set(BLOCK_RULES) == set(MODES), "every mode needs its block rules"
+class _BlockRules(Mapping):
+    """mode -> (rule in blocks < n, rule in blocks >= n): a read-only view of the mode table's rule columns."""
+
+    def __getitem__(self, mode: str) -> tuple[str, str]:
+        m = modes.MODES[mode]
+        return m.below, m.above
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(modes.MODES)
+
+    def __len__(self) -> int:
+        return len(modes.MODES)
+
+    def __repr__(self) -> str:
+        return repr(dict(self))
+
+
+BLOCK_RULES: Mapping[str, tuple[str, str]] = _BlockRules()
 
 
 def block_rule(cfg: ContextVLAConfig, layer: int) -> str:
     """The attention rule of backbone block ``layer`` in ``cfg.mode``."""
-    below, above = BLOCK_RULES[cfg.mode]
-    return below if layer < cfg.compress_layer else above
+    return cfg.mode_spec.rule(layer, cfg.compress_layer)
 
 
 def native_attention(backbone: VLMBackbone) -> str:
@@ -113,9 +132,12 @@ def native_attention(backbone: VLMBackbone) -> str:
 def past_is_cacheable(cfg: ContextVLAConfig, native: str) -> bool:
     """True when the past frames never attend to the current frame or the text in the blocks they
     go through, so they can be computed before the current frame arrives (and cached)."""
-    if cfg.past_layers == 0 or native == "causal":
-        return True
-    return all(block_rule(cfg, i) == CAUSAL for i in range(cfg.past_layers))
+    return cfg.mode_spec.past_is_cacheable(native, cfg.past_layers, cfg.compress_layer)
+
+
+def plan(backbone: VLMBackbone, cfg: ContextVLAConfig) -> Plan:
+    """How a call of ``cfg`` on ``backbone`` computes its prefix (``modes.plan``)."""
+    return modes.plan(cfg, native_attention(backbone))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -259,7 +281,7 @@ def encode_past(backbone: nn.Module, cfg: ContextVLAConfig, past_embeds: torch.T
         h, k, v = _block(layer, h, cos, sin, masks[rule], None, checkpoint)
         kv.append((k, v))
     context = context_valid = None
-    if cfg.mode == "contextvla":
+    if cfg.mode_spec.context_token:
         context, context_valid = _pool(h, toks.valid)
     return PastCache(kv=kv, valid=toks.valid, frame_ids=toks.frame, hidden=h, context=context,
                      context_valid=context_valid)
@@ -321,7 +343,7 @@ def _run(backbone: nn.Module, cfg: ContextVLAConfig, h: torch.Tensor, pos: torch
             else:
                 context, context_valid = past.context, past.context_valid
             past, n_past_keys = None, 0
-            if cfg.mode == "contextvla":
+            if cfg.mode_spec.context_token:
                 h = torch.cat([context.to(h.dtype), h], dim=1)
                 pos = torch.cat([backbone.visual_positions(b, current_slot(cfg) - 1, 1, h.device), pos], dim=-1)
                 toks = _context_token(cfg, context_valid) + toks
@@ -367,22 +389,61 @@ def embed_frames(backbone: nn.Module, images: torch.Tensor) -> torch.Tensor:
 
 def encode(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, frame_pad: torch.Tensor,
            text_ids: torch.Tensor, text_valid: torch.Tensor, checkpoint: bool = False) -> Prefix:
-    """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L).
+    """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L): the four
+    stages of ``plan(backbone, cfg)`` in order.
 
     ``checkpoint``: recompute each block in the backward pass (gradient checkpointing)."""
-    if cfg.uses_memory:  # the history stays in the vision tower; the VLM runs single's path
-        embeds = memory_tokens(backbone, cfg, images, frame_pad, checkpoint)
-        return encode_current(backbone, cfg, None, embeds, backbone.embed_text(text_ids), text_valid, checkpoint)
-    if cfg.past_layers == 0:
+    how = plan(backbone, cfg)
+    if how.path == CURRENT:
         images, frame_pad = images[:, -1:], frame_pad[:, -1:]
-    embeds = embed_frames(backbone, images)
-    text = backbone.embed_text(text_ids)
-    if cfg.past_layers == 0:
-        return encode_current(backbone, cfg, None, embeds[:, -1], text, text_valid, checkpoint)
-    if not past_is_cacheable(cfg, native_attention(backbone)):
-        return encode_joint(backbone, cfg, embeds, frame_pad, text, text_valid, checkpoint)
-    past = encode_past(backbone, cfg, embeds[:, :-1], frame_pad[:, :-1], checkpoint)
-    return encode_current(backbone, cfg, past, embeds[:, -1], text, text_valid, checkpoint)
+    feats = embed_window(backbone, cfg, how, images)
+    past = None
+    if how.path in (SPLIT, MEMORY):
+        past = prepare_past(backbone, cfg, how, feats[:, :-1], frame_pad[:, :-1], checkpoint)
+    current = current_tokens(backbone, cfg, how, feats[:, -1], past, checkpoint)
+    return encode_call(backbone, cfg, how, current, past, backbone.embed_text(text_ids), text_valid,
+                       window=feats, frame_pad=frame_pad, checkpoint=checkpoint)
+
+
+def embed_window(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, images: torch.Tensor) -> torch.Tensor:
+    """Stage 1, each frame on its own (computed once per frame): (B, T, V, 3, H, W) -> (B, T, V*P, D)
+    image tokens, or for the ``memory`` path the vision features before the first space-time layer."""
+    if how.path == MEMORY:
+        return memory_features(backbone, cfg, images)
+    return embed_frames(backbone, images)
+
+
+def prepare_past(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, past: torch.Tensor, past_pad: torch.Tensor,
+                 checkpoint: bool = False):
+    """Stage 2, before the current frame exists (``split`` and ``memory`` paths): the past frames'
+    stage-1 output (B, T-1, V*P, D) and pad flags (B, T-1) -> a ``PastCache`` (``split``) or the
+    vision tower's ``TemporalCache`` (``memory``), reusable across control steps."""
+    if how.path == MEMORY:
+        return memory_past(backbone, cfg, past, past_pad, checkpoint=checkpoint)
+    if how.path == SPLIT:
+        return encode_past(backbone, cfg, past, past_pad, checkpoint)
+    raise ValueError(f"mode={cfg.mode!r}: the {how.path} path has no past to prepare apart from the call")
+
+
+def current_tokens(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, current: torch.Tensor, past,
+                   checkpoint: bool = False) -> torch.Tensor:
+    """Stage 3: the current frame's image tokens (B, V*P, D) for the VLM; the ``memory`` path runs the
+    rest of the vision tower on its stage-1 features, attending to ``past``."""
+    if how.path == MEMORY:
+        return memory_current(backbone, cfg, past, current, checkpoint=checkpoint)
+    return current
+
+
+def encode_call(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, current: torch.Tensor, past,
+                text_embeds: torch.Tensor, text_valid: torch.Tensor, *, window: torch.Tensor | None = None,
+                frame_pad: torch.Tensor | None = None, checkpoint: bool = False) -> Prefix:
+    """Stage 4, the VLM blocks: the current frame's tokens (B, V*P, D) and the text, attending to the
+    ``split`` path's ``PastCache``; the ``joint`` path runs the whole ``window`` (B, T, V*P, D) with
+    ``frame_pad`` (B, T) as one sequence instead."""
+    if how.path == JOINT:
+        return encode_joint(backbone, cfg, window, frame_pad, text_embeds, text_valid, checkpoint)
+    return encode_current(backbone, cfg, past if how.path == SPLIT else None, current, text_embeds, text_valid,
+                          checkpoint)
 
 
 # ----------------------------------------------------------------------------------------------

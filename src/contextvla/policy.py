@@ -11,6 +11,7 @@ normalizes on the way in and un-normalizes on the way out, with the statistics i
 
 from __future__ import annotations
 
+import copy
 import json
 from collections import deque
 from pathlib import Path
@@ -177,6 +178,17 @@ class ContextVLAPolicy(nn.Module):
         return make_guide(rtc, batch=batch, horizon=cfg.action_horizon, action_dim=cfg.action_dim,
                           max_action_dim=cfg.max_action_dim, device=device,
                           normalize=lambda a: self.normalizer.normalize(ACTION_KEY, a))
+
+    def shared_view(self, **overrides: Any) -> "ContextVLAPolicy":
+        """The same policy (the very same modules and weights) under another config, with its own history
+        and action queue. Only for fields that do not change parameter shapes (``mode``, ``num_frames``,
+        ``compress_layer``, ``frame_stride``, ``n_action_steps``): e.g. every mode of one benchmark."""
+        view = copy.copy(self)  # shallow: ``_modules`` / ``_parameters`` are shared, not copied
+        view.config = self.config.replace(**overrides)
+        view._history = FrameHistory(view.config.input_frames, view.config.frame_stride)
+        view._queue = deque()
+        view._last_action = None
+        return view
 
     # ------------------------------------------------------------------------------------------
     # deployment: one control step at a time

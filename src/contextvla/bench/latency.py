@@ -23,14 +23,12 @@ through blocks < n and >= n, expert denoising) says where each row's time goes.
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
 import platform
 import time
 import warnings
-from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -39,6 +37,7 @@ import torch
 from .. import context
 from ..config import ContextVLAConfig
 from ..history import FrameHistory
+from ..modes import CURRENT, JOINT, MEMORY, SPLIT
 
 ROWS = ("single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache")
 OPTIONAL_ROWS = ("full+cache", "full_causal", "full_causal+cache", "drop")
@@ -110,11 +109,7 @@ def shared_view(policy: Any, **overrides: Any) -> Any:
     Only for fields that do not change parameter shapes (``mode``, ``num_frames``,
     ``compress_layer``, ``frame_stride``, ``n_action_steps``). The view gets its own history/queue.
     """
-    view = copy.copy(policy)  # shallow: ``_modules`` / ``_parameters`` are shared, not copied
-    view.config = policy.config.replace(**overrides)
-    view._history = FrameHistory(view.config.num_frames, view.config.frame_stride)
-    view._queue = deque()
-    return view
+    return policy.shared_view(**overrides)
 
 
 def summarize(samples_ms: Sequence[float]) -> dict[str, Any]:
@@ -304,16 +299,14 @@ def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at:
             t0 = now()
             obs = policy.prepare_observation(batch)
             t1 = now()
-            emb, past, joint, vision_ms, past_ms = _vision_and_past(policy, obs, cached_past, now)
+            how = context.plan(bb, cfg)
+            current, past, window, vision_ms, past_ms = _vision_and_past(policy, how, obs, cached_past, now)
             marks.clear()
             t3 = now()
             text = bb.embed_text(obs["text_ids"])
-            if cfg.uses_memory:  # the history is folded into emb: single's VLM path
-                prefix = context.encode_current(bb, cfg, None, emb, text, obs["text_valid"])
-            elif joint:  # the past sees the present: one sequence (its past blocks are in the current columns)
-                prefix = context.encode_joint(bb, cfg, emb, obs["frame_pad"], text, obs["text_valid"])
-            else:
-                prefix = context.encode_current(bb, cfg, past, emb[:, -1], text, obs["text_valid"])
+            # joint: the past sees the present, one sequence (its past blocks are in the current columns)
+            prefix = context.encode_call(bb, cfg, how, current, past, text, obs["text_valid"], window=window,
+                                         frame_pad=obs["frame_pad"])
             t4 = now()
             policy.decode(prefix, obs["state"], noise)
             t5 = now()
@@ -326,27 +319,23 @@ def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at:
             "expert_ms": (t5 - t4) * 1e3, "total_ms": (t5 - t0) * 1e3}
 
 
-def _vision_and_past(policy: Any, obs: dict[str, Any], cached_past: Any, now: Callable[[], float]):
-    """The vision tower and the past's work of one call: (image tokens, past, joint, vision ms, past ms)."""
+def _vision_and_past(policy: Any, how: Any, obs: dict[str, Any], cached_past: Any, now: Callable[[], float]):
+    """The vision tower and the past's work of one call (the first three stages of ``context.encode``):
+    (the current frame's image tokens, the past, the window for the joint path, vision ms, past ms)."""
     cfg, bb = policy.config, policy.backbone
     images, pad = obs["images"], obs["frame_pad"]
-    if cached_past is not None or (cfg.past_layers == 0 and not cfg.uses_memory):
+    if cached_past is not None or how.path == CURRENT:
         images = images[:, -1:]
     t = now()
-    if cfg.uses_memory:
-        feats = context.memory_features(bb, cfg, images)
-        t_feats = now()
-        past = cached_past if cached_past is not None else context.memory_past(bb, cfg, feats[:, :-1], pad[:, :-1])
-        t_past = now()
-        emb = context.memory_current(bb, cfg, past, feats[:, -1])  # the current frame's space-time layers
-        return emb, None, False, (t_feats - t + now() - t_past) * 1e3, (t_past - t_feats) * 1e3
-    emb = context.embed_frames(bb, images)
-    t_vision = now()
+    feats = context.embed_window(bb, cfg, how, images)
+    t_feats = now()
     past = cached_past
-    joint = bool(cfg.past_layers) and not context.past_is_cacheable(cfg, context.native_attention(bb))
-    if cached_past is None and cfg.past_layers and not joint:
-        past = context.encode_past(bb, cfg, emb[:, :-1], pad[:, :-1])
-    return emb, past, joint, (t_vision - t) * 1e3, (now() - t_vision) * 1e3
+    if cached_past is None and how.path in (SPLIT, MEMORY):
+        past = context.prepare_past(bb, cfg, how, feats[:, :-1], pad[:, :-1])
+    t_past = now()
+    current = context.current_tokens(bb, cfg, how, feats[:, -1], past)  # mem: the current frame's space-time layers
+    window = feats if how.path == JOINT else None
+    return current, past, window, (t_feats - t + now() - t_past) * 1e3, (t_past - t_feats) * 1e3
 
 
 def phase_table(views: dict[str, Any], batch: dict[str, Any], noise: torch.Tensor, reps: int) -> dict[str, Any]:

@@ -63,6 +63,7 @@ import torch
 from .. import context, inputs
 from ..backbones.siglip_memory import TemporalCache
 from ..history import FrameHistory
+from ..modes import JOINT
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +155,8 @@ class StreamingPolicy:
         self._stream = None
         self._main_stream = None
         self.timings: dict[str, Any] = {}
-        self.caches_past = context.past_is_cacheable(self.config, context.native_attention(policy.backbone))
+        self.plan = context.plan(policy.backbone, self.config)  # which path every call takes (modes.plan)
+        self.caches_past = self.plan.caches_past
         if not self.caches_past:
             log.warning("mode=%r: the past frames attend to the current frame and the text (the backbone's own "
                         "bidirectional attention), so they cannot be cached: every call recomputes its %d frames "
@@ -259,7 +261,7 @@ class StreamingPolicy:
     @property
     def _uses_past(self) -> bool:
         """The calls need past frames: in VLM blocks (past_layers > 0) or in the vision tower (mode="mem")."""
-        return self.config.past_layers > 0 or self.config.uses_memory
+        return self.plan.uses_past
 
     def _push(self, obs: Mapping[str, Any]) -> _Frame:
         cfg = self.config
@@ -292,10 +294,8 @@ class StreamingPolicy:
             if not todo:
                 return
             pixels = torch.stack([f.pixels for f in todo], dim=1)  # (B, m, V, 3, H, W)
-            if self.config.uses_memory:  # per frame: the vision layers before the first space-time layer
-                tokens = context.memory_features(self.policy.backbone, self.config, pixels)
-            else:
-                tokens = context.embed_frames(self.policy.backbone, pixels)
+            # image tokens; mode="mem": per frame, the vision layers before the first space-time layer
+            tokens = context.embed_window(self.policy.backbone, self.config, self.plan, pixels)
             ready = None
             if tokens.is_cuda:  # on the worker's stream: the main stream reads the tokens later, and the pixels'
                 producer = torch.cuda.current_stream(tokens.device)
@@ -340,33 +340,29 @@ class StreamingPolicy:
                         head_inputs=head_inputs, noise=noise, rtc=rtc, hold_action=hold_action, t0=t0)
 
     def _compute(self, job: ChunkJob) -> torch.Tensor:
-        policy, cfg, bb = self.policy, self.config, self.policy.backbone
+        """The call: the stages of ``context.encode`` (``self.plan``), with the per-frame work taken from
+        the history and the past from the prepared cache when it is there."""
+        policy, cfg, bb, how = self.policy, self.config, self.policy.backbone, self.plan
         frame = job.frame
         waited, hit = 0.0, None
         text = bb.embed_text(job.ids)
-        if not self._uses_past:
-            self._embed([frame])
-            prefix = context.encode_current(bb, cfg, None, self._tokens([frame])[:, 0], text, job.valid)
-        elif not self.caches_past:  # the whole window through the backbone, as one sequence
+        window = pad = past = current = None
+        if how.path == JOINT:  # the whole window through the backbone, as one sequence
             self._embed(job.items)
-            embeds = self._tokens(job.items)
-            pad = torch.tensor(job.pads, dtype=torch.bool, device=embeds.device).expand(embeds.shape[0], -1)
-            prefix = context.encode_joint(bb, cfg, embeds, pad, text, job.valid)
+            window = self._tokens(job.items)
+            pad = torch.tensor(job.pads, dtype=torch.bool, device=window.device).expand(window.shape[0], -1)
         else:
             self._embed([frame])  # the current frame: the only vision-tower work on the path
-            if job.prepared is not None:
-                tw = _now()
-                past = job.prepared.future.result()
-                waited, hit = (_now() - tw) * 1e3, True
-            else:
-                past = self._encode_past(job.items[:-1], job.pads[:-1])
-                hit = False
-            current = self._tokens([frame])[:, 0]
-            if cfg.uses_memory:  # the rest of the vision tower on the current frame, then single's path
-                prefix = context.encode_current(bb, cfg, None, context.memory_current(bb, cfg, past, current),
-                                                text, job.valid)
-            else:
-                prefix = context.encode_current(bb, cfg, past, current, text, job.valid)
+            if how.uses_past:
+                if job.prepared is not None:
+                    tw = _now()
+                    past = job.prepared.future.result()
+                    waited, hit = (_now() - tw) * 1e3, True
+                else:
+                    past = self._encode_past(job.items[:-1], job.pads[:-1])
+                    hit = False
+            current = context.current_tokens(bb, cfg, how, self._tokens([frame])[:, 0], past)
+        prefix = context.encode_call(bb, cfg, how, current, past, text, job.valid, window=window, frame_pad=pad)
         chunk = policy.decode(prefix, job.state, job.noise, hold_action=job.hold_action, rtc=job.rtc,
                               **job.head_inputs)
         if chunk.is_cuda:
@@ -384,14 +380,12 @@ class StreamingPolicy:
         return state, ids, valid
 
     def _encode_past(self, items: list[_Frame], pads: list[bool]) -> Any:
-        """The next call's past: a ``context.PastCache`` (VLM blocks), or for mode="mem" the vision
-        tower's ``siglip_memory.TemporalCache``."""
+        """The next call's past (``context.prepare_past``): a ``context.PastCache`` (VLM blocks), or for
+        mode="mem" the vision tower's ``siglip_memory.TemporalCache``."""
         self._embed(items)
         embeds = self._tokens(items)  # (B, T-1, V*P, D)
         pad = torch.tensor(pads, dtype=torch.bool, device=embeds.device).expand(embeds.shape[0], -1)
-        if self.config.uses_memory:
-            return context.memory_past(self.policy.backbone, self.config, embeds, pad)
-        return context.encode_past(self.policy.backbone, self.config, embeds, pad)
+        return context.prepare_past(self.policy.backbone, self.config, self.plan, embeds, pad)
 
     # ------------------------------------------------------------------------------------------
     # preparation of the next call
