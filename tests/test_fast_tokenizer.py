@@ -310,3 +310,41 @@ def test_cli_fit_fast(tmp_path, capsys):
     rc = main(["fit-fast", "--dataset", str(tmp_path / "ds"), "--action-horizon", "10", "--vocab-size", "4",
                "--out", str(tmp_path / "tok2")])
     assert rc == 1 and "vocab_size=4" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("norm,style", [("quantile", "lerobot"), ("quantile", "openpi"), ("mean_std", "lerobot")])
+def test_fit_fast_normalizes_exactly_as_the_policy(tmp_path, norm, style):
+    """The chunks fit-fast fits on are, bit for bit, what the pi0-FAST head encodes: normalize.py in float32
+    with the policy's normalization_style (the old CLI had its own float64 formulas and no style at all, so a
+    ``lerobot``-style policy saw other numbers than its tokenizer was fitted on)."""
+    torch = pytest.importorskip("torch")
+    from contextvla import ContextVLAConfig, ContextVLAPolicy
+    from contextvla.cli import main
+    from contextvla.tokenizers.cli import load_action_chunks, read_actions
+
+    act, _, st = _write_dataset(tmp_path / "ds")
+    horizon = 8
+    chunks = load_action_chunks(tmp_path / "ds", horizon, norm=norm, style=style)
+    raw, episodes = read_actions(tmp_path / "ds")
+    starts = np.flatnonzero(np.r_[True, np.diff(episodes) != 0])[:2]  # two chunks inside their episodes
+    cfg = ContextVLAConfig.from_preset("tiny", action_horizon=horizon, n_action_steps=4, normalization_style=style,
+                                       normalization={"observation.state": "identity", "action": norm})
+    policy = ContextVLAPolicy(cfg, stats={"action": st})
+    batch = {"action": torch.tensor(np.stack([raw[s: s + horizon] for s in starts]), dtype=torch.float32)}
+    seen, _ = policy.prepare_actions(batch, len(starts))
+    assert np.array_equal(chunks[starts], seen[..., :3].double().numpy())
+
+    # the tokenizer records it; a policy normalizing otherwise refuses the tokenizer, naming the fix
+    rc = main(["fit-fast", "--dataset", str(tmp_path / "ds"), "--action-horizon", str(horizon), "--vocab-size", "256",
+               "--norm", norm, "--norm-style", style, "--out", str(tmp_path / "tok")])
+    assert rc == 0
+    assert FASTTokenizer.load(tmp_path / "tok").normalization == {"mode": norm, "style": style}
+    assert json.loads((tmp_path / "tok" / "fit_report.json").read_text())["norm_style"] == style
+    fast = cfg.replace(action_head="fast", fast_tokenizer=str(tmp_path / "tok"), max_text_len=64)
+    ContextVLAPolicy(fast, stats={"action": st})  # the same normalization: accepted
+    other = "openpi" if style == "lerobot" else "lerobot"
+    with pytest.raises(ValueError, match=rf"fitted on actions normalized with '{norm}' \({style} style\), the policy "
+                                         rf"normalizes them with '{norm}' \({other} style\).*--norm-style {other}"):
+        ContextVLAPolicy(fast.replace(normalization_style=other), stats={"action": st})
+    with pytest.raises(ValueError, match=r"--norm identity"):
+        ContextVLAPolicy(fast.replace(normalization={"observation.state": "identity", "action": "identity"}))

@@ -102,6 +102,7 @@ class FASTHead(ActionHead):
                 f"FAST tokenizer {cfg.fast_tokenizer!r} was fitted on chunks (H, D) = "
                 f"{(self.fast.action_horizon, self.fast.action_dim)}, the config has "
                 f"(action_horizon, action_dim) = {(cfg.action_horizon, cfg.action_dim)}")
+        self._check_normalization(cfg)
         text = make_tokenizer(cfg.tokenizer)
         self.action_prefix_ids = list(text.encode(ACTION_PREFIX))
         end = text.encode(END_MARKER)
@@ -118,6 +119,21 @@ class FASTHead(ActionHead):
         self.register_buffer("_code_len", torch.tensor(lengths, dtype=torch.long), persistent=False)
         self.last_decode: dict[str, Any] | None = None
         self.decode_stats = {"chunks": 0, "failed": 0, "clipped": 0}
+
+    def _check_normalization(self, cfg: ContextVLAConfig) -> None:
+        """The tokenizer must have been fitted on actions normalized as this policy normalizes them (when it
+        says how: ``contextvla fit-fast`` records it; a tokenizer fitted in Python without it is trusted)."""
+        fitted = self.fast.normalization
+        if fitted is None:
+            return
+        mode = cfg.normalization.get("action", "identity")
+        ours = {"mode": mode, "style": cfg.normalization_style if mode != "identity" else fitted["style"]}
+        if fitted != ours:
+            raise ValueError(
+                f"FAST tokenizer {cfg.fast_tokenizer!r} was fitted on actions normalized with {fitted['mode']!r} "
+                f"({fitted['style']} style), the policy normalizes them with {mode!r} ({cfg.normalization_style} "
+                f"style): its tokens would encode other numbers. Refit with `contextvla fit-fast --norm {mode} "
+                f"--norm-style {cfg.normalization_style}` or set normalization['action'] / normalization_style")
 
     def _check_ids(self, text: Any, vocab: int) -> None:
         rng = f"[{self.low_id}, {self.top_id}]"

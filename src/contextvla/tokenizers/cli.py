@@ -2,11 +2,14 @@
 
 Reads ``data/*/*.parquet`` (columns ``episode_index``, the action column, and ``frame_index``
 if present, for ordering) directly with pyarrow, normalizes each frame with
-``meta/stats.json`` (quantile: ``2 (x - q01) / (q99 - q01 + 1e-6) - 1``, the pi0-FAST choice;
-or mean_std / identity), cuts one chunk of ``--action-horizon`` frames starting at every
-``--stride``-th frame of every episode (chunks running past the episode end repeat its last
-action, as LeRobot's delta_timestamps padding does), fits, saves the tokenizer to ``--out`` and
-writes ``--out/fit_report.json`` with the compression ratio and the round-trip error.
+``meta/stats.json`` exactly as the policy will (``contextvla.normalize.Normalizer`` in float32:
+``--norm`` quantile, the pi0-FAST choice, or mean_std / identity, and ``--norm-style`` openpi or
+lerobot, i.e. the policy's ``normalization["action"]`` and ``normalization_style``), cuts one
+chunk of ``--action-horizon`` frames starting at every ``--stride``-th frame of every episode
+(chunks running past the episode end repeat its last action, as LeRobot's delta_timestamps
+padding does), fits, saves the tokenizer to ``--out`` and writes ``--out/fit_report.json`` with
+the compression ratio and the round-trip error. The tokenizer records the normalization it was
+fitted under, and a pi0-FAST policy whose normalization differs refuses it.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ import numpy as np
 
 from .fast import FASTTokenizer
 
-EPS = 1e-6  # same as contextvla.normalize.EPS
 NORMS = ("quantile", "mean_std", "identity")
+STYLES = ("openpi", "lerobot")  # contextvla.normalize's normalization_style
 REPORT_FILE = "fit_report.json"
 # Peak memory of HF tokenizers' BpeTrainer, measured here: ~115 bytes per coefficient (N*H*D), linear in N.
 BPE_BYTES_PER_COEFFICIENT = 120
@@ -37,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="directory for tokenizer.json, fast_config.json, fit_report.json")
     parser.add_argument("--max-chunks", type=int, default=None, help="fit on a random subset of at most N chunks (BPE training needs ~120 bytes per coefficient: "
                         "N*H*D*120 B; default: all chunks)")
-    parser.add_argument("--norm", choices=NORMS, default="quantile", help="action normalization (default quantile)")
+    parser.add_argument("--norm", choices=NORMS, default="quantile",
+                        help="action normalization, the policy's normalization['action'] (default quantile)")
+    parser.add_argument("--norm-style", choices=STYLES, default="openpi",
+                        help="where eps enters, the policy's normalization_style (default openpi)")
     parser.add_argument("--action-key", default="action", help="action column in the parquet files (default 'action')")
     parser.add_argument("--stride", type=int, default=1, help="frames between chunk starts (default 1: every frame)")
     parser.add_argument("--eval-chunks", type=int, default=2000,
@@ -103,8 +109,18 @@ def read_actions(dataset: str | Path, action_key: str = "action") -> tuple[np.nd
     return act[order], ep[order]
 
 
-def normalize_actions(actions: np.ndarray, stats: dict[str, Any] | None, mode: str) -> np.ndarray:
-    """Per-frame normalization with LeRobot stats of the action feature (same formulas as contextvla.normalize)."""
+def normalize_actions(actions: np.ndarray, stats: dict[str, Any] | None, mode: str,
+                      style: str = "openpi") -> np.ndarray:
+    """Per-frame normalization with LeRobot stats of the action feature: ``contextvla.normalize`` itself,
+    in float32 as the policy computes it (``prepare_actions``), so the tokenizer is fitted on the very
+    numbers the pi0-FAST head encodes. Returns float64 (the tokenizer's input type)."""
+    import torch
+
+    from ..io_keys import ACTION_KEY
+    from ..normalize import Normalizer
+
+    if style not in STYLES:
+        raise ValueError(f"normalization style must be one of {STYLES}, got {style!r}")
     if mode == "identity":
         return actions.astype(np.float64)
     if stats is None:
@@ -113,13 +129,13 @@ def normalize_actions(actions: np.ndarray, stats: dict[str, Any] | None, mode: s
     missing = [k for k in need if k not in stats]
     if missing:
         raise ValueError(f"action stats lack {missing}, needed by --norm {mode}")
-    a, b = (np.asarray(stats[k], dtype=np.float64).reshape(-1) for k in need)
     d = actions.shape[1]
-    if a.size != d or b.size != d:
-        raise ValueError(f"action stats have {a.size} values per statistic, actions have {d} dimensions")
-    if mode == "quantile":
-        return 2.0 * (actions - a) / (b - a + EPS) - 1.0
-    return (actions - a) / (b + EPS)
+    sizes = {np.asarray(stats[k]).size for k in need}
+    if sizes != {d}:
+        raise ValueError(f"action stats have {sorted(sizes)} values per statistic, actions have {d} dimensions")
+    norm = Normalizer({ACTION_KEY: mode}, {ACTION_KEY: {k: stats[k] for k in need}}, dims={ACTION_KEY: d}, style=style)
+    x = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
+    return norm.normalize(ACTION_KEY, x).double().numpy()
 
 
 def load_action_stats(dataset: str | Path, action_key: str = "action") -> dict[str, Any]:
@@ -157,6 +173,7 @@ def load_action_chunks(
     action_horizon: int,
     *,
     norm: str = "quantile",
+    style: str = "openpi",
     max_chunks: int | None = None,
     stride: int = 1,
     seed: int = 0,
@@ -169,7 +186,7 @@ def load_action_chunks(
         raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")
     actions, episodes = read_actions(dataset, action_key)
     stats = load_action_stats(dataset, action_key) if norm != "identity" else None
-    actions = normalize_actions(actions, stats, norm)
+    actions = normalize_actions(actions, stats, norm, style)
     starts, stops = chunk_starts(episodes, stride)
     if max_chunks is not None:
         if max_chunks < 1:
@@ -212,6 +229,7 @@ def run(args: argparse.Namespace) -> int:
             args.dataset,
             args.action_horizon,
             norm=args.norm,
+            style=args.norm_style,
             max_chunks=args.max_chunks,
             stride=args.stride,
             seed=args.seed,
@@ -222,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
         if need_gb > 4:
             print(f"fit-fast: note: BPE training on {len(chunks)} chunks needs about {need_gb:.0f} GB of memory; "
                   "--max-chunks bounds it", file=sys.stderr)
-        tok = FASTTokenizer.fit(chunks, vocab_size=args.vocab_size, scale=args.scale)
+        tok = FASTTokenizer.fit(chunks, vocab_size=args.vocab_size, scale=args.scale,
+                                normalization={"mode": args.norm, "style": args.norm_style})
     except (FileNotFoundError, ValueError) as e:
         print(f"fit-fast: error: {e}", file=sys.stderr)
         return 1
@@ -238,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
         "out": str(out.resolve()),
         "action_key": args.action_key,
         "norm": args.norm,
+        "norm_style": args.norm_style,
         "stride": args.stride,
         "fit_chunks": int(len(chunks)),
         "tokenizer": tok.config(),
@@ -247,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
     (out / REPORT_FILE).write_text(json.dumps(report, indent=2) + "\n")
     rt = evaluation["round_trip"]
     print(f"fit-fast: {tok}")
-    print(f"  fitted on {len(chunks)} chunks of shape {chunks.shape[1:]} ({args.norm} normalization) in {t_fit:.1f}s")
+    print(f"  fitted on {len(chunks)} chunks of shape {chunks.shape[1:]} ({args.norm} normalization, "
+          f"{args.norm_style} style) in {t_fit:.1f}s")
     print(f"  compression ratio {evaluation['compression_ratio']:.2f} "
           f"({evaluation['tokens_per_chunk']['mean']:.1f} tokens per chunk of {tok.num_coefficients} values)")
     print(f"  round trip on {evaluation['chunks']} chunks: max abs error {rt['max_abs_error']:.4f}, "

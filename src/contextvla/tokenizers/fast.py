@@ -106,8 +106,10 @@ class FASTTokenizer:
 
     Build one with :meth:`fit` or :meth:`load`. Attributes: ``scale``, ``min_token`` /
     ``max_token`` (the fitted coefficient range), ``action_horizon`` (H), ``action_dim`` (D),
-    ``vocab_size`` (the id space: every id is ``< vocab_size``) and ``num_tokens`` (ids
-    actually learned, ``<= vocab_size``; BPE stops early when no pair occurs twice).
+    ``vocab_size`` (the id space: every id is ``< vocab_size``), ``num_tokens`` (ids
+    actually learned, ``<= vocab_size``; BPE stops early when no pair occurs twice) and
+    ``normalization`` (``{"mode": ..., "style": ...}``: how the actions it was fitted on were
+    normalized, as ``contextvla fit-fast`` records it; None when not recorded).
     """
 
     def __init__(
@@ -120,8 +122,12 @@ class FASTTokenizer:
         action_horizon: int,
         action_dim: int,
         vocab_size: int,
+        normalization: dict[str, str] | None = None,
     ):
         self.scale = float(scale)
+        self.normalization = dict(normalization) if normalization is not None else None
+        if self.normalization is not None and set(self.normalization) != {"mode", "style"}:
+            raise ValueError(f"normalization must be {{'mode': ..., 'style': ...}}, got {normalization!r}")
         self.min_token = int(min_token)
         self.max_token = int(max_token)
         self.action_horizon = int(action_horizon)
@@ -189,8 +195,10 @@ class FASTTokenizer:
         scale: float = 10.0,
         *,
         show_progress: bool = False,
+        normalization: dict[str, str] | None = None,
     ) -> "FASTTokenizer":
-        """Fit on normalized action chunks ``(N, H, D)``.
+        """Fit on normalized action chunks ``(N, H, D)`` (``normalization``: how they were normalized,
+        ``{"mode": "quantile" | "mean_std" | "identity", "style": "openpi" | "lerobot"}``, recorded).
 
         Raises ``ValueError`` if the rounded coefficients take more distinct values than
         ``vocab_size`` (lower ``scale``, raise ``vocab_size``, or check that the actions are
@@ -242,6 +250,7 @@ class FASTTokenizer:
             action_horizon=horizon,
             action_dim=dim,
             vocab_size=vocab_size,
+            normalization=normalization,
         )
 
     # ------------------------------------------------------------------ encode
@@ -408,6 +417,7 @@ class FASTTokenizer:
             "action_dim": self.action_dim,
             "vocab_size": self.vocab_size,
             "num_tokens": self.num_tokens,
+            **({"normalization": self.normalization} if self.normalization is not None else {}),
         }
 
     def save(self, directory: str | Path) -> Path:
@@ -437,6 +447,7 @@ class FASTTokenizer:
             action_horizon=cfg["action_horizon"],
             action_dim=cfg["action_dim"],
             vocab_size=cfg["vocab_size"],
+            normalization=cfg.get("normalization"),
         )
         if "num_tokens" in cfg and int(cfg["num_tokens"]) != tok.num_tokens:
             raise ValueError(f"{d}: config says {cfg['num_tokens']} tokens, tokenizer.json has {tok.num_tokens}")
