@@ -11,10 +11,8 @@ Token layout (k+1 = T frames, V camera views, P tokens per view, L text tokens):
 
 Attention rules
 ---------------
-Which keys a token may see is decided per block by one of two rules (the mode table,
-``modes.MODES``, says which rule each mode uses in blocks < n and in blocks >= n, how far the past
-goes and whether ``m`` is kept; ``BLOCK_RULES`` below is its rule columns; ``attention_mask``
-implements the rules):
+Which keys a token may see is decided per block by one of two rules (``BLOCK_RULES`` below says
+which rule each mode uses in blocks < n and in blocks >= n; ``attention_mask`` implements them):
 
 - ``native``: the backbone's own prefix attention, declared by the adapter as
   ``backbone.native_attention``: ``"bidirectional"`` for PaliGemma / pi0 (every valid prefix token
@@ -31,8 +29,9 @@ Everywhere: padded tokens (history frames flagged ``<camera>_is_pad``, padded te
 token with no valid past) are never attended to, and every token may attend to itself (so no
 attention row is empty).
 
-``BLOCK_RULES`` (mode: rule in blocks < n, rule in blocks >= n; the data is ``modes.MODES``, kept
-torch-free there so that the config reads it too)::
+``BLOCK_RULES`` (mode: rule in blocks < n, rule in blocks >= n): the rule columns of the mode table
+``modes.MODES``, which also says how far the past goes and whether ``m`` is kept (torch-free, so
+that the config reads it too)::
 
     single       native  native   only [current frame, text]: exactly the backbone (pi0 for pi0 weights)
     full         native  native   all frames in every block: what a user feeding T frames to the VLM gets
@@ -52,29 +51,21 @@ so results agree to float rounding). On a natively causal backbone that is ``sin
 PaliGemma it differs from ``single`` in blocks < n, where the current frame does not see the text.
 
 ``mem`` (MEM-style video memory): every ``mem_temporal_every``-th SigLIP layer attends across
-frames per patch position, frame-causally (``backbones/siglip_memory.py``); the past frames leave
-the tower after its last such layer, so only the current frame's P tokens per view reach the VLM,
-at the current frame's slots of ``single`` (``past_layers`` is 0: no past frame enters any VLM
-block). Everything after the vision tower is the ``single`` path; with one frame, or a fully
-padded history, ``mem`` computes what ``single`` computes. Its past is cacheable too (the past
-frames never see the current one): ``memory_past`` keeps their keys/values at the space-time
-layers, ``memory_current`` runs the current frame attending to them (``memory_tokens`` = both).
+frames per patch position, frame-causally (``backbones/siglip_memory.py``); only the current
+frame's P tokens per view reach the VLM, at ``single``'s slots, and everything after the vision
+tower is ``single``'s path. Its past is cacheable too: ``memory_past`` keeps the past frames'
+keys/values at the space-time layers, ``memory_current`` runs the current frame against them.
 
 Computation: the past can be cached when, in the blocks it goes through, it never attends to the
 current frame or the text (``past_is_cacheable``: every such block uses ``causal``, or the
-backbone is natively causal). Then the past runs on its own (``encode_past``) and the current
-frame + text attend to its cached keys/values (``encode_current``): the same two functions serve
-training, uncached inference and the streaming cache, so they cannot disagree. Otherwise (``full``
-on PaliGemma) every frame, the current one and the text go through the blocks as one sequence
-(``encode_joint``); tests check the split against ``encode_joint`` for every cacheable mode.
-
-Which of these a call runs is decided once, by ``plan`` (``modes.plan``: the paths ``current``,
-``split``, ``joint``, ``memory``), and carried out in four stages that every caller runs in the
-same order, each with its own caching or timing around them (``encode`` for training and uncached
-inference, ``inference.StreamingPolicy``, ``bench latency``): ``embed_window`` (each frame's vision
-work), ``prepare_past`` (what can be computed before the current frame: a ``PastCache`` or the
-vision tower's ``TemporalCache``), ``current_tokens`` (the current frame's image tokens) and
-``encode_call`` (the VLM blocks over the current frame and the text).
+backbone is natively causal). Then it runs on its own (``encode_past``) and the current frame +
+text attend to its keys/values (``encode_current``); otherwise (``full`` on PaliGemma) everything
+is one sequence (``encode_joint``; tests check the split against it for every cacheable mode).
+Which path a call takes is decided once, by ``plan`` (``modes.plan``: ``current``, ``split``,
+``joint``, ``memory``), and run as four stages that training and uncached inference (``encode``),
+the streaming cache and ``bench latency`` call in the same order, each with its own caching or
+timing around them: ``embed_window`` (each frame's vision work), ``prepare_past`` (what can be
+computed before the current frame), ``current_tokens`` and ``encode_call`` (the VLM blocks).
 
 Position ids: every token keeps ONE position for all layers. Visual slot of (frame f, view v,
 patch p) is ``(f * V + v) * P + p``; text follows the current frame; ``m`` takes the slot just
@@ -87,7 +78,7 @@ positions are identical in training, prefill and decoding because they are all c
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import nn
@@ -99,24 +90,8 @@ from .modes import CAUSAL, CURRENT, JOINT, MEMORY, NATIVE, SPLIT, Plan
 
 CONTEXT, VISUAL, TEXT = 0, 1, 2
 
-class _BlockRules(Mapping):
-    """mode -> (rule in blocks < n, rule in blocks >= n): a read-only view of the mode table's rule columns."""
 
-    def __getitem__(self, mode: str) -> tuple[str, str]:
-        m = modes.MODES[mode]
-        return m.below, m.above
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(modes.MODES)
-
-    def __len__(self) -> int:
-        return len(modes.MODES)
-
-    def __repr__(self) -> str:
-        return repr(dict(self))
-
-
-BLOCK_RULES: Mapping[str, tuple[str, str]] = _BlockRules()
+BLOCK_RULES = modes.BLOCK_RULES  # mode -> (rule in blocks < n, rule in blocks >= n), the table's rule columns
 
 
 def block_rule(cfg: ContextVLAConfig, layer: int) -> str:

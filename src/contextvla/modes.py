@@ -33,7 +33,7 @@ Torch-free; imports nothing of ours (``contextvla.config`` reads it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator, Mapping
 
 NATIVE, CAUSAL = "native", "causal"  # attention rules (context.attention_mask)
 NONE, TO_N, ALL = "none", "to_n", "all"  # how far the past frames go through the VLM blocks
@@ -89,6 +89,22 @@ MODES: dict[str, Mode] = {m.name: m for m in (
          "MEM-style video memory: the history stays in the vision tower; the VLM sees what single sees"),
 )}
 MODE_NAMES = tuple(MODES)
+
+
+class _BlockRules(Mapping):
+    """mode -> (rule in blocks < n, rule in blocks >= n): a read-only view of the table's rule columns."""
+
+    def __getitem__(self, mode: str) -> tuple[str, str]:
+        return MODES[mode].below, MODES[mode].above
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(MODES)
+
+    def __len__(self) -> int:
+        return len(MODES)
+
+
+BLOCK_RULES: Mapping[str, tuple[str, str]] = _BlockRules()  # also context.BLOCK_RULES
 
 
 @dataclass(frozen=True)

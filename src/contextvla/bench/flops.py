@@ -29,7 +29,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from .. import context
-from .latency import DTYPES, bench_config
+from .common import DTYPES, bench_config
 
 META = torch.device("meta")
 

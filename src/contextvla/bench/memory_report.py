@@ -22,7 +22,7 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from .latency import bench_config
+from .common import bench_config
 from .memory_model import GB, REGIMES, Setup, estimate, history_curve
 
 MODES = (("single", "single", None), ("full", "full", None), ("contextvla-n2", "contextvla", 2))

@@ -38,7 +38,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from .latency import bench_config, bar_chart, machine_info, summarize, sync
+from .common import bar_chart, bench_config, machine_info, summarize, sync
 from .live_memory import LiveTensorPeak, resident_bytes, resident_tensors
 from .memory_model import REGIMES, SavedTensors, Setup, estimate
 
@@ -293,7 +293,7 @@ def measure_sweep(specs: Sequence[dict[str, Any]], log: Callable[[str], None] = 
     such. CUDA's ``max_memory_allocated`` is exact this way; a CPU's peak RSS is not (freed memory
     stays resident), so CPU rows from a sweep carry no RSS numbers."""
     from ..train.setup import set_gradient_checkpointing
-    from .latency import shared_view
+    from .common import shared_view
 
     out: dict[str, dict[str, Any]] = {}
     groups: dict[str, list[dict[str, Any]]] = {}
