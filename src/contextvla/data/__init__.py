@@ -8,7 +8,8 @@ from .compat import check_compatible, compatibility_problems
 from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError
 from .reader import DatasetMeta, LeRobotDataset, resolve_root
 from .stats import RunningStats, compute_stats
-from .windows import MultiFrameDataset, chunk_deltas, clamp_window, frame_deltas
+from .indexing import chunk_deltas, clamp_window, frame_deltas
+from .windows import MultiFrameDataset
 from .writer import LeRobotWriter
 
 __all__ = [

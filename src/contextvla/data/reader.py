@@ -24,6 +24,7 @@ import torch
 from torch.utils.data import Dataset
 
 from . import format as fmt
+from .indexing import clamp_window
 from .video import decode_frames
 
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
@@ -333,8 +334,6 @@ class LeRobotDataset(Dataset):
 
     def window(self, row: int, deltas: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         """Rows for offsets ``deltas`` around ``row``, clamped to its episode, and the pad mask."""
-        from .windows import clamp_window
-
         ep = int(self._columns["episode_index"][row])
         return clamp_window(row, deltas, *self.episode_bounds(ep))
 
