@@ -12,7 +12,7 @@ import torch
 
 from contextvla.eval import cli as eval_cli
 from contextvla.eval import evaluate, load_policy
-from contextvla.eval.realtime import realtime_grid
+from contextvla.eval.grid import realtime_grid
 from contextvla.eval.smoothness import action_scale, episode_smoothness, summarize
 from test_eval_fakes import LineEnv, make_line_env
 

@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     delays = args.delay_steps or [0]
     try:
         if strategies != ["sync"] or delays != [0]:
-            from .realtime import realtime_grid
+            from .grid import realtime_grid
 
             if strategies == ["sync"]:
                 print("error: --delay-steps applies to --strategy naive / rtc (sync waits for every chunk)",

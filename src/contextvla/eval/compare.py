@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from .envs import cameras_for_policies
-from .harness import EvalResult, _build_env, _jsonable, evaluate
+from .build import build_env
+from .harness import EvalResult, _jsonable, evaluate
 from .stats import mcnemar_exact_p
 
 
@@ -156,7 +157,7 @@ def compare(policies: Sequence[Any], env: Any, *, episodes: int = 20, seed: int 
         shared = env  # workers build their own envs from the name/factory
         own = False
     else:
-        shared, own = _build_env(env, env_kwargs)
+        shared, own = build_env(env, env_kwargs)
     task = task_name or (env if isinstance(env, str) else None)
     kw = dict(env_kwargs=env_kwargs) if shared is env and env_kwargs else {}
     out = Path(out_dir) if out_dir is not None else None

@@ -28,7 +28,6 @@ What one evaluation does (see docs/CONTRACTS.md for the env and policy interface
 from __future__ import annotations
 
 import os
-import random
 import time
 import warnings
 from dataclasses import dataclass
@@ -58,39 +57,14 @@ from .checks import (  # noqa: F401  (re-exported: the public names of the harne
     env_max_steps,
     to_policy_observation,
 )
+from .build import EnvLike, PolicyLike
+from .build import build_env as _build_env
+from .build import build_policy as _build_policy
+from .build import policy_name as _policy_name  # noqa: F401
+from .build import seed_everything  # noqa: F401  (re-exported)
 from .envs import cameras_for_policies, make_env  # noqa: F401  (make_env: re-exported)
 from .results import CSV_FIELDS, EpisodeResult, EvalResult, _jsonable, _versions, env_description  # noqa: F401
 
-EnvLike = Any  # a gymnasium.Env following CONTRACTS.md, an env name, or a factory () -> env
-PolicyLike = Any  # an object with reset()/select_action(), a spec string, or a factory (env) -> policy
-
-
-def _build_env(env: EnvLike, env_kwargs: Mapping[str, Any] | None):
-    """(env, created_here)."""
-    if isinstance(env, str):
-        return make_env(env, **dict(env_kwargs or {})), True
-    if callable(env) and not hasattr(env, "step"):
-        return env(), True
-    if env_kwargs:
-        raise ValueError("env_kwargs only apply when the env is given by name")
-    return env, False
-
-
-def _build_policy(policy: PolicyLike, env, device: str | None, policy_kwargs: Mapping[str, Any] | None = None):
-    """(policy, default name)."""
-    if isinstance(policy, str):
-        from .policies import load_policy
-
-        kwargs = {} if policy in ("random", "expert") else dict(policy_kwargs or {})  # options are for nn:/checkpoints
-        return load_policy(policy, env=env, device=device, **kwargs)
-    if callable(policy) and not hasattr(policy, "select_action"):
-        p = policy(env)
-        return p, _policy_name(p)
-    return policy, _policy_name(policy)
-
-
-def _policy_name(policy: Any) -> str:
-    return str(getattr(policy, "name", None) or type(policy).__name__)
 
 
 def _task_name(env: Any, given: str | None) -> str:
@@ -129,12 +103,6 @@ def _queue_empty(policy: Any) -> bool | None:
         return None if q is None else len(q) == 0
     except TypeError:
         return None
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -89,7 +89,7 @@ def inspect_episode(policy: Any, env: Any, expert: Any, task: str, episode: int,
                     every: int = 5) -> EpisodeInspection:
     """One expert episode with the policy tracing every ``every``-th window (see the module docstring)."""
     from contextvla.eval.checks import to_policy_observation
-    from contextvla.eval.harness import seed_everything
+    from contextvla.eval.build import seed_everything
 
     cfg = policy.config
     res = EpisodeInspection(episode=episode, seed=seed, attention=new_accumulator(policy))
