@@ -112,3 +112,18 @@ def test_registries_refuse_classes_that_do_not_fit():
         BACKBONES.unregister("nomem")
     with pytest.raises(TypeError, match="native_attention='sideways'"):
         type("Sideways", (VLMBackbone,), {"name": "sideways", "native_attention": "sideways"})
+
+
+def test_no_capability_probe_on_a_head_or_backbone():
+    """Capabilities are declared (ActionHead / VLMBackbone class attributes), never probed with hasattr/getattr."""
+    import ast
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "src" / "contextvla"
+    probes = []
+    for path in src.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("hasattr", "getattr")
+                    and node.args and any(w in ast.unparse(node.args[0]) for w in ("head", "backbone", "bb"))):
+                probes.append(f"{path.relative_to(src)}:{node.lineno}: {ast.unparse(node)}")
+    assert not probes, probes
