@@ -29,6 +29,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from .. import context
+from ..modes import MEMORY
 from .common import DTYPES, bench_config
 
 META = torch.device("meta")
@@ -86,24 +87,22 @@ def call_row(policy: Any, cached: bool, b: int = 1) -> dict[str, Any]:
             flops, _ = _count(lambda: decode(context.encode(bb, cfg, x["images"], x["frame_pad"], x["text_ids"],
                                                             x["text_valid"])))
             return {"flops": flops}
-        text = lambda: bb.embed_text(x["text_ids"])  # noqa: E731
-        if cfg.uses_memory:
-            per_frame, feats = _count(lambda: context.memory_features(bb, cfg, x["images"]))
-            per_frame //= cfg.num_frames
-            prepared, past = _count(lambda: context.memory_past(bb, cfg, feats[:, :-1], x["frame_pad"][:, :-1]))
-            critical, _ = _count(lambda: decode(context.encode_current(
-                bb, cfg, None, context.memory_current(bb, cfg, past, context.memory_features(
-                    bb, cfg, x["images"][:, -1:])[:, 0]), text(), x["text_valid"])))
-            cache = _bytes(t for kv in past.kv for t in kv)
-            history = (cfg.num_frames - 1) * _bytes([feats[:, 0]])
-        else:
-            per_frame, emb = _count(lambda: context.embed_frames(bb, x["images"]))
-            per_frame //= cfg.num_frames
-            prepared, past = _count(lambda: context.encode_past(bb, cfg, emb[:, :-1], x["frame_pad"][:, :-1]))
-            critical, _ = _count(lambda: decode(context.encode_current(
-                bb, cfg, past, context.embed_frames(bb, x["images"][:, -1:])[:, 0], text(), x["text_valid"])))
-            cache = _bytes([t for kv in past.kv for t in kv] + [past.hidden, past.context])
-            history = (cfg.num_frames - 1) * _bytes([emb[:, 0]])
+        # the streaming call's stages (context.plan): per frame, the prepared past, then the critical path
+        how = context.plan(bb, cfg)
+        per_frame, feats = _count(lambda: context.embed_window(bb, cfg, how, x["images"]))
+        per_frame //= cfg.num_frames
+        prepared, past = _count(lambda: context.prepare_past(bb, cfg, how, feats[:, :-1], x["frame_pad"][:, :-1]))
+
+        def call():
+            feat = context.embed_window(bb, cfg, how, x["images"][:, -1:])[:, 0]
+            current = context.current_tokens(bb, cfg, how, feat, past)
+            return decode(context.encode_call(bb, cfg, how, current, past, bb.embed_text(x["text_ids"]),
+                                              x["text_valid"]))
+
+        critical, _ = _count(call)
+        kept = [t for kv in past.kv for t in kv]  # the vision tower's keys/values (mem) or the blocks' (+ m)
+        cache = _bytes(kept if how.path == MEMORY else kept + [past.hidden, past.context])
+        history = (cfg.num_frames - 1) * _bytes([feats[:, 0]])
     return {"flops": critical, "prepared_flops": prepared, "per_frame_flops": per_frame, "cache_bytes": cache,
             "history_bytes": history}
 
