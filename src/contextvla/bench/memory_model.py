@@ -283,12 +283,12 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
     v, t, e = cfg.backbone.vision, cfg.backbone.text, cfg.expert
     vis, dec_b, dec_e = _vision(v), _decoder(t), _decoder(e)
     n_layers, n_past = cfg.num_layers, cfg.past_layers
-    frames = 1 if cfg.mode == "single" else cfg.num_frames
+    frames = cfg.input_frames
     views, patches = len(cfg.cameras), cfg.tokens_per_view
     text = s.text_tokens if s.text_tokens is not None else cfg.max_text_len
     l_past = (frames - 1) * views * patches if n_past else 0
     l_cur = views * patches + text
-    l_after = l_cur + (1 if cfg.mode == "contextvla" and n_past < n_layers else 0)
+    l_after = l_cur + (1 if cfg.mode_spec.context_token and n_past < n_layers else 0)
     l_exp = 1 + cfg.action_horizon
     segs: list[Segment] = []
     forward_work = 0
@@ -381,11 +381,11 @@ def backbone_blocks(cfg: Any, l_past: int, l_cur: int, l_after: int) -> dict[str
     native attention): (name, layer, tokens, keys, last-of-its-stream) in forward order, the
     streams' rotary tables, the keys each layer leaves to the expert, and the keys checkpointed
     blocks keep alive."""
-    from ..context import past_is_cacheable
+    from ..modes import JOINT, plan
 
     n_layers, n_past = cfg.num_layers, cfg.past_layers
     blocks, ropes, kept = [], [], []
-    if l_past and not past_is_cacheable(cfg, "bidirectional"):  # `full`: one joint sequence through every block
+    if l_past and plan(cfg, "bidirectional").path == JOINT:  # `full`: one joint sequence through every block
         joint = l_past + l_cur
         ropes.append(("joint", joint))
         blocks = [(f"all frames + text, block {i}", i, joint, joint, i == n_layers - 1) for i in range(n_layers)]
@@ -415,7 +415,7 @@ def frame_stack(s: Setup) -> int:
     """The step's frames stacked in fp32 (the forward's first peak: while they are normalized to
     [-1, 1], before the vision tower, three copies exist and nothing is saved yet)."""
     cfg = s.config
-    frames = 1 if cfg.mode == "single" else cfg.num_frames
+    frames = cfg.input_frames
     return s.batch * frames * len(cfg.cameras) * 3 * cfg.image_size[0] * cfg.image_size[1] * 4
 
 
@@ -427,9 +427,9 @@ def _grad_work(tokens: int, width: int, mlp: int, c: int) -> int:
 
 def estimate(s: Setup) -> dict[str, Any]:
     """Predicted memory (bytes and GiB) of a steady-state training step (AdamW states allocated)."""
-    if getattr(s.config, "action_head", "flow") != "flow" or s.config.backbone.family != "paligemma":
+    if s.config.action_head != "flow" or s.config.backbone.family != "paligemma":
         raise NotImplementedError("the memory model covers the PaliGemma backbone with the flow (pi0) head")
-    if s.config.mode == "mem":  # its space-time vision layers are not modelled: measured rows only
+    if s.config.mode_spec.vision_memory:  # its space-time vision layers are not modelled: measured rows only
         raise NotImplementedError("the memory model does not cover mode='mem' (the history in the vision tower); "
                                   "use the measured rows or `contextvla bench flops` (saved activations)")
     if s.regime not in REGIMES:
