@@ -16,7 +16,7 @@ from typing import Any
 
 from .backbones import BACKBONES, VISION_MEMORY
 from .heads import HEADS
-from .modes import MODE_NAMES as MODES
+from .modes import MODE_NAMES as MODES  # noqa: F401  (re-exported: the mode names)
 from .modes import MODES as MODE_TABLE
 from .modes import TO_N
 from .presets import PRESETS
