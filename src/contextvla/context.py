@@ -29,7 +29,9 @@ Everywhere: padded tokens (history frames flagged ``<camera>_is_pad``, padded te
 token with no valid past) are never attended to, and every token may attend to itself (so no
 attention row is empty).
 
-``BLOCK_RULES`` (mode: rule in blocks < n, rule in blocks >= n)::
+``BLOCK_RULES`` (mode: rule in blocks < n, rule in blocks >= n): the rule columns of the mode table
+``modes.MODES``, which also says how far the past goes and whether ``m`` is kept (torch-free, so
+that the config reads it too)::
 
     single       native  native   only [current frame, text]: exactly the backbone (pi0 for pi0 weights)
     full         native  native   all frames in every block: what a user feeding T frames to the VLM gets
@@ -49,21 +51,21 @@ so results agree to float rounding). On a natively causal backbone that is ``sin
 PaliGemma it differs from ``single`` in blocks < n, where the current frame does not see the text.
 
 ``mem`` (MEM-style video memory): every ``mem_temporal_every``-th SigLIP layer attends across
-frames per patch position, frame-causally (``backbones/siglip_memory.py``); the past frames leave
-the tower after its last such layer, so only the current frame's P tokens per view reach the VLM,
-at the current frame's slots of ``single`` (``past_layers`` is 0: no past frame enters any VLM
-block). Everything after the vision tower is the ``single`` path; with one frame, or a fully
-padded history, ``mem`` computes what ``single`` computes. Its past is cacheable too (the past
-frames never see the current one): ``memory_past`` keeps their keys/values at the space-time
-layers, ``memory_current`` runs the current frame attending to them (``memory_tokens`` = both).
+frames per patch position, frame-causally (``backbones/siglip_memory.py``); only the current
+frame's P tokens per view reach the VLM, at ``single``'s slots, and everything after the vision
+tower is ``single``'s path. Its past is cacheable too: ``memory_past`` keeps the past frames'
+keys/values at the space-time layers, ``memory_current`` runs the current frame against them.
 
 Computation: the past can be cached when, in the blocks it goes through, it never attends to the
 current frame or the text (``past_is_cacheable``: every such block uses ``causal``, or the
-backbone is natively causal). Then the past runs on its own (``encode_past``) and the current
-frame + text attend to its cached keys/values (``encode_current``): the same two functions serve
-training, uncached inference and the streaming cache, so they cannot disagree. Otherwise (``full``
-on PaliGemma) every frame, the current one and the text go through the blocks as one sequence
-(``encode_joint``); tests check the split against ``encode_joint`` for every cacheable mode.
+backbone is natively causal). Then it runs on its own (``encode_past``) and the current frame +
+text attend to its keys/values (``encode_current``); otherwise (``full`` on PaliGemma) everything
+is one sequence (``encode_joint``; tests check the split against it for every cacheable mode).
+Which path a call takes is decided once, by ``plan`` (``modes.plan``: ``current``, ``split``,
+``joint``, ``memory``), and run as four stages that training and uncached inference (``encode``),
+the streaming cache and ``bench latency`` call in the same order, each with its own caching or
+timing around them: ``embed_window`` (each frame's vision work), ``prepare_past`` (what can be
+computed before the current frame), ``current_tokens`` and ``encode_call`` (the VLM blocks).
 
 Position ids: every token keeps ONE position for all layers. Visual slot of (frame f, view v,
 patch p) is ``(f * V + v) * P + p``; text follows the current frame; ``m`` takes the slot just
@@ -81,44 +83,36 @@ from typing import Callable, Sequence
 import torch
 from torch import nn
 
-from .config import MODES, ContextVLAConfig
+from . import modes
+from .backbones.base import NATIVE_ATTENTION, VLMBackbone
+from .config import ContextVLAConfig
+from .modes import CAUSAL, CURRENT, JOINT, MEMORY, NATIVE, SPLIT, Plan
 
 CONTEXT, VISUAL, TEXT = 0, 1, 2
-NATIVE, CAUSAL = "native", "causal"
-NATIVE_ATTENTION = ("bidirectional", "causal")  # what a backbone may declare as its own prefix rule
 
-BLOCK_RULES: dict[str, tuple[str, str]] = {
-    # mode          blocks < n   blocks >= n
-    "single":      (NATIVE,      NATIVE),
-    "full":        (NATIVE,      NATIVE),
-    "full_causal": (CAUSAL,      CAUSAL),
-    "contextvla":  (CAUSAL,      NATIVE),
-    "drop":        (CAUSAL,      NATIVE),
-    "mem":         (NATIVE,      NATIVE),  # no past frame enters the VLM (past_layers = 0): it is single's
-}
-assert set(BLOCK_RULES) == set(MODES), "every mode needs its block rules"
+
+BLOCK_RULES = modes.BLOCK_RULES  # mode -> (rule in blocks < n, rule in blocks >= n), the table's rule columns
 
 
 def block_rule(cfg: ContextVLAConfig, layer: int) -> str:
     """The attention rule of backbone block ``layer`` in ``cfg.mode``."""
-    below, above = BLOCK_RULES[cfg.mode]
-    return below if layer < cfg.compress_layer else above
+    return cfg.mode_spec.rule(layer, cfg.compress_layer)
 
 
-def native_attention(backbone: nn.Module) -> str:
-    rule = getattr(backbone, "native_attention", None)
-    if rule not in NATIVE_ATTENTION:
-        raise ValueError(f"{type(backbone).__name__}.native_attention={rule!r}: a backbone must declare its own "
-                         f"prefix attention, one of {NATIVE_ATTENTION}")
-    return rule
+def native_attention(backbone: VLMBackbone) -> str:
+    """The backbone's own prefix rule (declared by its class: ``VLMBackbone.native_attention``)."""
+    return backbone.native_attention
 
 
 def past_is_cacheable(cfg: ContextVLAConfig, native: str) -> bool:
     """True when the past frames never attend to the current frame or the text in the blocks they
     go through, so they can be computed before the current frame arrives (and cached)."""
-    if cfg.past_layers == 0 or native == "causal":
-        return True
-    return all(block_rule(cfg, i) == CAUSAL for i in range(cfg.past_layers))
+    return cfg.mode_spec.past_is_cacheable(native, cfg.past_layers, cfg.compress_layer)
+
+
+def plan(backbone: VLMBackbone, cfg: ContextVLAConfig) -> Plan:
+    """How a call of ``cfg`` on ``backbone`` computes its prefix (``modes.plan``)."""
+    return modes.plan(cfg, native_attention(backbone))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -262,7 +256,7 @@ def encode_past(backbone: nn.Module, cfg: ContextVLAConfig, past_embeds: torch.T
         h, k, v = _block(layer, h, cos, sin, masks[rule], None, checkpoint)
         kv.append((k, v))
     context = context_valid = None
-    if cfg.mode == "contextvla":
+    if cfg.mode_spec.context_token:
         context, context_valid = _pool(h, toks.valid)
     return PastCache(kv=kv, valid=toks.valid, frame_ids=toks.frame, hidden=h, context=context,
                      context_valid=context_valid)
@@ -282,7 +276,7 @@ def encode_current(backbone: nn.Module, cfg: ContextVLAConfig, past: PastCache |
     pos = torch.cat([backbone.visual_positions(b, start, n_vis, h.device),
                      backbone.text_positions(start + n_vis, text_valid)], dim=-1)
     toks = _current_tokens(cfg, n_vis, text_valid)
-    return _run(backbone, cfg, h, pos, toks, past, 0, _next_position(backbone, start + n_vis, text_valid), checkpoint)
+    return _run(backbone, cfg, h, pos, toks, past, 0, backbone.next_position(start + n_vis, text_valid), checkpoint)
 
 
 def encode_joint(backbone: nn.Module, cfg: ContextVLAConfig, embeds: torch.Tensor, frame_pad: torch.Tensor,
@@ -302,14 +296,8 @@ def encode_joint(backbone: nn.Module, cfg: ContextVLAConfig, embeds: torch.Tenso
     pos = torch.cat([backbone.visual_positions(b, 0, t * n_tok, h.device),
                      backbone.text_positions(start + n_tok, text_valid)], dim=-1)
     toks = _past_tokens(cfg, frame_pad[:, :-1]) + _current_tokens(cfg, n_tok, text_valid)
-    return _run(backbone, cfg, h, pos, toks, None, n_past, _next_position(backbone, start + n_tok, text_valid),
+    return _run(backbone, cfg, h, pos, toks, None, n_past, backbone.next_position(start + n_tok, text_valid),
                 checkpoint)
-
-
-def _next_position(backbone: nn.Module, text_start: int, text_valid: torch.Tensor) -> torch.Tensor:
-    if hasattr(backbone, "next_position"):  # e.g. Qwen2.5-VL: text positions do not follow the slots 1:1
-        return backbone.next_position(text_start, text_valid)
-    return text_start + text_valid.long().sum(dim=1)
 
 
 def _run(backbone: nn.Module, cfg: ContextVLAConfig, h: torch.Tensor, pos: torch.Tensor, toks: Tokens,
@@ -330,7 +318,7 @@ def _run(backbone: nn.Module, cfg: ContextVLAConfig, h: torch.Tensor, pos: torch
             else:
                 context, context_valid = past.context, past.context_valid
             past, n_past_keys = None, 0
-            if cfg.mode == "contextvla":
+            if cfg.mode_spec.context_token:
                 h = torch.cat([context.to(h.dtype), h], dim=1)
                 pos = torch.cat([backbone.visual_positions(b, current_slot(cfg) - 1, 1, h.device), pos], dim=-1)
                 toks = _context_token(cfg, context_valid) + toks
@@ -376,39 +364,71 @@ def embed_frames(backbone: nn.Module, images: torch.Tensor) -> torch.Tensor:
 
 def encode(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, frame_pad: torch.Tensor,
            text_ids: torch.Tensor, text_valid: torch.Tensor, checkpoint: bool = False) -> Prefix:
-    """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L).
+    """The uncached prefix: images (B, T, V, 3, H, W), frame_pad (B, T), text (B, L): the four
+    stages of ``plan(backbone, cfg)`` in order.
 
     ``checkpoint``: recompute each block in the backward pass (gradient checkpointing)."""
-    if cfg.uses_memory:  # the history stays in the vision tower; the VLM runs single's path
-        embeds = memory_tokens(backbone, cfg, images, frame_pad, checkpoint)
-        return encode_current(backbone, cfg, None, embeds, backbone.embed_text(text_ids), text_valid, checkpoint)
-    if cfg.past_layers == 0:
+    how = plan(backbone, cfg)
+    if how.path == CURRENT:
         images, frame_pad = images[:, -1:], frame_pad[:, -1:]
-    embeds = embed_frames(backbone, images)
-    text = backbone.embed_text(text_ids)
-    if cfg.past_layers == 0:
-        return encode_current(backbone, cfg, None, embeds[:, -1], text, text_valid, checkpoint)
-    if not past_is_cacheable(cfg, native_attention(backbone)):
-        return encode_joint(backbone, cfg, embeds, frame_pad, text, text_valid, checkpoint)
-    past = encode_past(backbone, cfg, embeds[:, :-1], frame_pad[:, :-1], checkpoint)
-    return encode_current(backbone, cfg, past, embeds[:, -1], text, text_valid, checkpoint)
+    feats = embed_window(backbone, cfg, how, images)
+    past = None
+    if how.path in (SPLIT, MEMORY):
+        past = prepare_past(backbone, cfg, how, feats[:, :-1], frame_pad[:, :-1], checkpoint)
+    current = current_tokens(backbone, cfg, how, feats[:, -1], past, checkpoint)
+    return encode_call(backbone, cfg, how, current, past, backbone.embed_text(text_ids), text_valid,
+                       window=feats, frame_pad=frame_pad, checkpoint=checkpoint)
+
+
+def embed_window(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, images: torch.Tensor) -> torch.Tensor:
+    """Stage 1, each frame on its own (computed once per frame): (B, T, V, 3, H, W) -> (B, T, V*P, D)
+    image tokens, or for the ``memory`` path the vision features before the first space-time layer."""
+    if how.path == MEMORY:
+        return memory_features(backbone, cfg, images)
+    return embed_frames(backbone, images)
+
+
+def prepare_past(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, past: torch.Tensor, past_pad: torch.Tensor,
+                 checkpoint: bool = False):
+    """Stage 2, before the current frame exists (``split`` and ``memory`` paths): the past frames'
+    stage-1 output (B, T-1, V*P, D) and pad flags (B, T-1) -> a ``PastCache`` (``split``) or the
+    vision tower's ``TemporalCache`` (``memory``), reusable across control steps."""
+    if how.path == MEMORY:
+        return memory_past(backbone, cfg, past, past_pad, checkpoint=checkpoint)
+    if how.path == SPLIT:
+        return encode_past(backbone, cfg, past, past_pad, checkpoint)
+    raise ValueError(f"mode={cfg.mode!r}: the {how.path} path has no past to prepare apart from the call")
+
+
+def current_tokens(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, current: torch.Tensor, past,
+                   checkpoint: bool = False) -> torch.Tensor:
+    """Stage 3: the current frame's image tokens (B, V*P, D) for the VLM; the ``memory`` path runs the
+    rest of the vision tower on its stage-1 features, attending to ``past``."""
+    if how.path == MEMORY:
+        return memory_current(backbone, cfg, past, current, checkpoint=checkpoint)
+    return current
+
+
+def encode_call(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, current: torch.Tensor, past,
+                text_embeds: torch.Tensor, text_valid: torch.Tensor, *, window: torch.Tensor | None = None,
+                frame_pad: torch.Tensor | None = None, checkpoint: bool = False) -> Prefix:
+    """Stage 4, the VLM blocks: the current frame's tokens (B, V*P, D) and the text, attending to the
+    ``split`` path's ``PastCache``; the ``joint`` path runs the whole ``window`` (B, T, V*P, D) with
+    ``frame_pad`` (B, T) as one sequence instead."""
+    if how.path == JOINT:
+        return encode_joint(backbone, cfg, window, frame_pad, text_embeds, text_valid, checkpoint)
+    return encode_current(backbone, cfg, past if how.path == SPLIT else None, current, text_embeds, text_valid,
+                          checkpoint)
 
 
 # ----------------------------------------------------------------------------------------------
 # mode="mem": MEM-style video memory in the vision tower (camera views are independent videos)
 # ----------------------------------------------------------------------------------------------
-def _memory_tower(backbone: nn.Module) -> nn.Module:
-    if not all(hasattr(backbone, f) for f in ("memory_features", "memory_past", "memory_current")):
-        raise ValueError(f"mode='mem' needs a backbone with a SigLIP vision tower (PaliGemma); "
-                         f"{type(backbone).__name__} has no space-time vision layers")
-    return backbone
-
-
 def memory_features(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor) -> torch.Tensor:
     """(B, T, V, 3, H, W) in [0, 1] -> (B, T, V*P, Dv): each frame through the vision layers before the
     first space-time layer (window-independent: computed once per frame)."""
     b, t, v = images.shape[:3]
-    feats = _memory_tower(backbone).memory_features(images.flatten(0, 2), cfg.mem_temporal_layers)
+    feats = backbone.memory_features(images.flatten(0, 2), cfg.mem_temporal_layers)
     return feats.reshape(b, t, v * feats.shape[1], feats.shape[2])
 
 
@@ -426,7 +446,7 @@ def memory_past(backbone: nn.Module, cfg: ContextVLAConfig, feats: torch.Tensor,
     feats: (B, T-1, V*P, Dv) ``memory_features`` of the past frames; past_pad: (B, T-1) bool."""
     views = len(cfg.cameras)
     pad = past_pad.repeat_interleave(views, dim=0)
-    return _memory_tower(backbone).memory_past(_per_view(feats, views), pad, cfg.mem_temporal_layers, checkpoint)
+    return backbone.memory_past(_per_view(feats, views), pad, cfg.mem_temporal_layers, checkpoint)
 
 
 def memory_current(backbone: nn.Module, cfg: ContextVLAConfig, past, feat: torch.Tensor,
@@ -434,7 +454,7 @@ def memory_current(backbone: nn.Module, cfg: ContextVLAConfig, past, feat: torch
     """(B, V*P, Dv) current-frame features -> (B, V*P, D) image tokens, attending to ``past`` (None: no history)."""
     views = len(cfg.cameras)
     b = feat.shape[0]
-    tokens = _memory_tower(backbone).memory_current(_per_view(feat, views), past, cfg.mem_temporal_layers, checkpoint)
+    tokens = backbone.memory_current(_per_view(feat, views), past, cfg.mem_temporal_layers, checkpoint)
     return tokens.reshape(b, views * tokens.shape[1], tokens.shape[2])
 
 

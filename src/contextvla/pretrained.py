@@ -67,12 +67,13 @@ from safetensors import safe_open
 from torch import nn
 
 from .config import ContextVLAConfig
+from .io_keys import ACTION_KEY as ACTION
+from .io_keys import STATE_KEY as STATE
 from .pretrained_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
                               map_paligemma_key, map_pi0_key, paligemma_config_overrides, pi0_config_overrides,
                               reference_pi0_key, stats_dict)
 
 log = logging.getLogger(__name__)
-STATE, ACTION = "observation.state", "action"
 _DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
 _FILE_DTYPES = {"BF16": torch.bfloat16, "F32": torch.float32, "F16": torch.float16, "F64": torch.float64}
 _HUB_PATTERNS = ["*.json", "*.safetensors", "assets/**/norm_stats.json", "tokenizer*", "tokenizer/*", "*.model"]
@@ -431,7 +432,7 @@ def _finish(policy, ckpt: _Checkpoint, plan: _Plan, report: LoadReport, dtype, f
     rule = FP32_RULES[fp32_rule]
     for alias_key, canon_key in plan.tied_checks:
         if not torch.equal(ckpt.get(alias_key), ckpt.get(canon_key)):
-            if "lm_head" not in alias_key or _reads_lm_head(policy.config):
+            if "lm_head" not in alias_key or policy.head.reads_lm_head:
                 why = f"; its {policy.config.action_head!r} head reads lm_head" if "lm_head" in alias_key else ""
                 raise ValueError(f"{alias_key} and {canon_key} differ, but the policy ties them (one tensor){why}")
             report.notes.append(f"{alias_key} differs from {canon_key} (an untied checkpoint, e.g. LeRobot >= 0.6); "
@@ -457,11 +458,6 @@ def _finish(policy, ckpt: _Checkpoint, plan: _Plan, report: LoadReport, dtype, f
         report.notes.append("skipped entries keep their fresh initialisation")
     policy.load_report = report
     return policy
-
-
-def _reads_lm_head(cfg: ContextVLAConfig) -> bool:
-    """pi0-FAST decodes with the backbone's ``lm_head``; the flow and DiT heads never read it."""
-    return cfg.action_head == "fast"
 
 
 def _retie(policy: nn.Module, aliases: dict[str, str]) -> None:

@@ -52,9 +52,8 @@ class EpisodeInspection:
 
 def new_accumulator(policy: Any) -> ContextAttention:
     cfg = policy.config
-    heads = policy.head.expert.config.num_attention_heads if cfg.action_head == "flow" else None
-    if cfg.action_head == "fast":
-        heads = cfg.backbone.text.num_attention_heads
+    layers = policy.head.suffix_layers(policy.backbone)  # the head's own attention over the prefix, if any
+    heads = None if layers is None else layers[0].self_attn.config.num_attention_heads
     return ContextAttention(cfg.num_layers, cfg.compress_layer, cfg.backbone.text.num_attention_heads, heads)
 
 
@@ -91,7 +90,7 @@ def inspect_episode(policy: Any, env: Any, expert: Any, task: str, episode: int,
                     every: int = 5) -> EpisodeInspection:
     """One expert episode with the policy tracing every ``every``-th window (see the module docstring)."""
     from contextvla.eval.checks import to_policy_observation
-    from contextvla.eval.harness import seed_everything
+    from contextvla.eval.build import seed_everything
 
     cfg = policy.config
     res = EpisodeInspection(episode=episode, seed=seed, attention=new_accumulator(policy))
