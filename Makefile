@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: demo test test-fast install clean
+.PHONY: demo test test-fast install clean lerobot test-lerobot
 
 $(STAMP): pyproject.toml Makefile
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3 ...)"; exit 1; }
@@ -31,6 +31,41 @@ test-fast: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m contextvla demo --out outputs/demo
+
+# LeRobot 0.6.1 beside the project (Python 3.12): the plugin (plugins/lerobot_policy_contextvla), its tests and
+# the LeRobot side of scripts/check_pi0_parity.py run there. Default place: .side/lerobot061 ($$CONTEXTVLA_LEROBOT_ENV moves it; see
+# src/contextvla/side_envs.py). torch 2.13.0 from PyPI is its CUDA build (~5 GB with its nvidia-* wheels; it runs on
+# the CPU); lerobot 0.6.1 asks for torch<2.12 / torchvision<0.27, so it goes in with --no-deps, followed by what its
+# core, dataset, training (accelerate), async-inference (grpcio, protobuf, matplotlib) and pi (scipy) parts import.
+# torchcodec is left out (LeRobot then decodes videos with PyAV), and so are wandb and the robot SDKs.
+LEROBOT_PYTHON ?= python3.12
+LEROBOT_ENV ?= $(or $(CONTEXTVLA_LEROBOT_ENV),.side/lerobot061)
+LEROBOT_PIP := PIP_CONSTRAINT= $(LEROBOT_ENV)/bin/python -m pip
+LEROBOT_STAMP := $(LEROBOT_ENV)/.installed
+
+$(LEROBOT_STAMP): pyproject.toml plugins/lerobot_policy_contextvla/pyproject.toml
+	@PYENV_VERSION=$${PYENV_VERSION:-3.12.1} command -v $(LEROBOT_PYTHON) >/dev/null 2>&1 || { echo "need $(LEROBOT_PYTHON) on PATH (or: make lerobot LEROBOT_PYTHON=...)"; exit 1; }
+	test -x $(LEROBOT_ENV)/bin/python || PYENV_VERSION=$${PYENV_VERSION:-3.12.1} $(LEROBOT_PYTHON) -m venv $(LEROBOT_ENV)
+	$(LEROBOT_PIP) install -q torch==2.13.0 torchvision==0.28.0 "transformers==5.27.1" "numpy>=2.0,<2.3" safetensors
+	$(LEROBOT_PIP) install -q --no-deps lerobot==0.6.1
+	$(LEROBOT_PIP) install -q "draccus>=0.11.6,<0.12" "einops>=0.8,<0.9" "packaging>=24.2,<26" "termcolor>=2.4,<4" \
+	    "Pillow>=10,<13" "gymnasium>=1.1.1,<2" "opencv-python-headless>=4.9,<4.14" "requests>=2.32,<3" "tqdm>=4.66,<5" \
+	    "setuptools>=71,<82" pyyaml "datasets>=4.8,<5" "pandas>=2,<3" "pyarrow>=21,<30" "av>=15,<16" "jsonlines>=4,<5" \
+	    "accelerate>=1.14,<2" "grpcio>=1.73.1,<2" "protobuf>=6.31.1,<8" "matplotlib>=3.10.3,<4" "scipy>=1.14,<2" \
+	    "deepdiff>=7.0.1,<9" "pyserial>=3.5,<4" tokenizers "mujoco>=3.3,<4" "websockets>=13" "msgpack>=1.0" "pytest>=8"
+	# the project and the plugin, editable; their dependencies are all above (no second torch)
+	$(LEROBOT_PIP) install -q --no-deps -e . -e plugins/lerobot_policy_contextvla
+	# LeRobot's own pi0 (the parity references) needs its pinned transformers (<5.6, with huggingface-hub<2), while
+	# contextvla's model code needs the transformers of .venv (5.27: SigLIP without the vision_model level): the
+	# pinned ones go to an overlay that only the reference scripts put first on PYTHONPATH.
+	$(LEROBOT_PIP) install -q --no-deps --upgrade --target $(LEROBOT_ENV)/pi0-reference transformers==5.5.4 \
+	    "huggingface-hub>=1.6,<2" "tokenizers>=0.22,<0.23" kernels==0.12.3
+	touch $(LEROBOT_STAMP)
+
+lerobot: $(LEROBOT_STAMP)
+
+test-lerobot: $(LEROBOT_STAMP)
+	$(LEROBOT_ENV)/bin/python -m pytest -q plugins/lerobot_policy_contextvla/tests
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -29,7 +29,10 @@ compares, for the same images, token ids, state, noise and time:
 Prints ONE line with the measured max |diff|s; exits 1 if a check fails (its name is printed),
 2 if the side environment is missing.
 
-Side environment (once; ``pip`` takes torch's CUDA build from PyPI, ~5 GB, it runs on the CPU)::
+Side environment: ``make lerobot`` builds it (the LeRobot plugin's environment; LeRobot's pinned
+transformers 5.5.4 sits in ``.side/lerobot061/pi0-reference``, which this script puts first on the
+reference's PYTHONPATH when it exists). By hand, for this script alone (once; ``pip`` takes torch's
+CUDA build from PyPI, ~5 GB, it runs on the CPU)::
 
     PYENV_VERSION=3.12.1 python3.12 -m venv .side/lerobot061
     P=.side/lerobot061/bin/pip
@@ -73,7 +76,11 @@ def run_reference(env: Path, out: Path) -> None:
         print(f"no LeRobot side environment at {env} (see this script's docstring for the recipe)")
         sys.exit(2)
     cmd = [str(python), str(ROOT / "scripts" / "pi0_parity_reference.py"), str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": "", "OMP_NUM_THREADS": "2"})
+    # `make lerobot` puts LeRobot's pinned transformers (<5.6) in an overlay: the env's own is contextvla's
+    overlay = env / "pi0-reference"
+    pythonpath = str(overlay) if overlay.is_dir() else ""
+    done = subprocess.run(cmd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": pythonpath, "OMP_NUM_THREADS": "2"})
     if done.returncode:
         sys.exit(f"the LeRobot side failed ({' '.join(cmd)}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
 
