@@ -50,7 +50,7 @@ $(LEROBOT_STAMP): pyproject.toml plugins/lerobot_policy_contextvla/pyproject.tom
 	$(LEROBOT_PIP) install -q --no-deps lerobot==0.6.1
 	$(LEROBOT_PIP) install -q "draccus>=0.11.6,<0.12" "einops>=0.8,<0.9" "packaging>=24.2,<26" "termcolor>=2.4,<4" \
 	    "Pillow>=10,<13" "gymnasium>=1.1.1,<2" "opencv-python-headless>=4.9,<4.14" "requests>=2.32,<3" "tqdm>=4.66,<5" \
-	    "setuptools>=71,<82" pyyaml "datasets>=4.8,<5" "pandas>=2,<3" "pyarrow>=21,<30" "av>=15,<16" "jsonlines>=4,<5" \
+	    "setuptools>=71,<82" pyyaml "datasets>=4.8,<5" "pandas>=2,<3" "pyarrow>=21,<30" "av==17.0.0" "jsonlines>=4,<5" \
 	    "accelerate>=1.14,<2" "grpcio>=1.73.1,<2" "protobuf>=6.31.1,<8" "matplotlib>=3.10.3,<4" "scipy>=1.14,<2" \
 	    "deepdiff>=7.0.1,<9" "pyserial>=3.5,<4" tokenizers "mujoco>=3.3,<4" "websockets>=13" "msgpack>=1.0" "pytest>=8"
 	# the project and the plugin, editable; their dependencies are all above (no second torch)
