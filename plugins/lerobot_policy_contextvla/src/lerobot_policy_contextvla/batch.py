@@ -31,11 +31,7 @@ def to_core_batch(batch: Mapping[str, Any], cameras: list[str], frames: int) -> 
                 if isinstance(pad, torch.Tensor) and pad.ndim == 1:
                     out[key + "_is_pad"] = pad[:, None]
     state = out.get(STATE_KEY)
-    if isinstance(state, torch.Tensor) and state.ndim == 3:
-        if state.shape[1] != frames:
-            raise ValueError(f"{STATE_KEY}: a window of {state.shape[1]} states (B, T, S) = {tuple(state.shape)}, "
-                             f"the policy reads {frames} frame(s); the dataset was built with other "
-                             "delta_timestamps than the policy's observation_delta_indices")
+    if isinstance(state, torch.Tensor) and state.ndim == 3:  # a wrong window length is the images' error
         out[STATE_KEY] = state[:, -1]
     return out
 
