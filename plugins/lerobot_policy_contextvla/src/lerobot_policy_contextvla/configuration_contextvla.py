@@ -147,6 +147,13 @@ class ContextVLAConfig(PreTrainedConfig):
                            max_state_dim=max(cfg.max_state_dim, state_dim),
                            max_action_dim=max(cfg.max_action_dim, action_dim), normalization=dict(IDENTITY))
 
+    def adopt(self, core: CoreConfig) -> None:
+        """Make ``core`` (the built model's config) this config's base, and the fields its values."""
+        self.core = core.to_dict()
+        for name, core_name in CORE_FIELDS.items():
+            value = getattr(core, core_name)
+            setattr(self, name, list(value) if isinstance(value, tuple) else value)
+
     def explicit_core_overrides(self) -> dict[str, Any]:
         """``overrides`` and the fields the user gave, as contextvla config overrides (for ``init_from``)."""
         given = getattr(self, "_explicit", {})

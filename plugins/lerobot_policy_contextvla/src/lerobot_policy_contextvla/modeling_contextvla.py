@@ -52,7 +52,7 @@ class ContextVLAPolicy(PreTrainedPolicy):
             core = load_initial(config)
         else:
             core = CorePolicy(config.core_config(), load_backbone_weights=not skip_init_from)
-        config.core = core.config.to_dict()  # what a checkpoint rebuilds (complete, independent of presets)
+        config.adopt(core.config)  # what a checkpoint rebuilds (complete, independent of presets)
         self.model = core
         self._stream = None
         self.reset()
