@@ -43,7 +43,7 @@ def single_frames(batch: Mapping[str, Any], cameras: list[str]) -> bool:
 
 
 def explain(error: ValueError, batch: Mapping[str, Any], cameras: list[str], frames: int,
-            delta_indices: list[int] | None) -> ValueError:
+            delta_indices: list[int] | None, training: bool = True) -> ValueError:
     """The inner model's error, with a hint for LeRobot users where the cause is LeRobot-side."""
     msg = str(error)
     hints = []
@@ -54,7 +54,7 @@ def explain(error: ValueError, batch: Mapping[str, Any], cameras: list[str], fra
                          f"dataset with the policy's observation_delta_indices {delta_indices} (lerobot-train does; "
                          "a LeRobotDataset made by hand needs delta_timestamps for every observation key)")
             break
-        if isinstance(img, torch.Tensor) and img.ndim == 4 and frames > 1:
+        if isinstance(img, torch.Tensor) and img.ndim == 4 and frames > 1 and training:
             hints.append(f"{IMAGE_PREFIX + cam} is one frame per sample {tuple(img.shape)}: training needs the "
                          f"history window, i.e. a dataset built with delta_timestamps from the policy's "
                          f"observation_delta_indices {delta_indices} (one frame per call is for select_action)")

@@ -73,10 +73,10 @@ class ContextVLAPolicy(PreTrainedPolicy):
         cfg = self.model.config
         return batching.to_core_batch(batch, list(cfg.cameras), cfg.input_frames)
 
-    def _explained(self, error: ValueError, batch: dict[str, Any]) -> ValueError:
+    def _explained(self, error: ValueError, batch: dict[str, Any], training: bool = True) -> ValueError:
         cfg = self.model.config
         return batching.explain(error, batch, list(cfg.cameras), cfg.input_frames,
-                                self.config.observation_delta_indices)
+                                self.config.observation_delta_indices, training=training)
 
     def get_optim_params(self) -> list[torch.nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
@@ -114,7 +114,7 @@ class ContextVLAPolicy(PreTrainedPolicy):
                 return self.stream.predict_chunk(self._core(batch), noise=noise)
             return self.model.predict_action_chunk(self._core(batch), noise=noise)
         except ValueError as e:
-            raise self._explained(e, batch) from e
+            raise self._explained(e, batch, training=False) from e
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs: Any) -> Tensor:
@@ -128,5 +128,5 @@ class ContextVLAPolicy(PreTrainedPolicy):
                 return self.stream.select_action(obs, noise=noise)
             return self.model.select_action(obs, noise=noise)
         except ValueError as e:
-            raise self._explained(e, batch) from e
+            raise self._explained(e, batch, training=False) from e
 
