@@ -42,7 +42,7 @@ def trained(dataset_dir, tmp_path_factory) -> Path:
 
 
 def episodes(d: Path) -> list[dict]:
-    return json.loads((d / "results.json").read_text())["episodes"]
+    return json.loads((d / "results.json").read_text())["per_episode"]
 
 
 SAME = ("seed", "success", "partial_success", "length", "reward", "policy_calls", "chunk_switches", "step_jump_mean",
