@@ -37,7 +37,9 @@ demo: $(STAMP)
 # src/contextvla/side_envs.py). torch 2.13.0 from PyPI is its CUDA build (~5 GB with its nvidia-* wheels; it runs on
 # the CPU); lerobot 0.6.1 asks for torch<2.12 / torchvision<0.27, so it goes in with --no-deps, followed by what its
 # core, dataset, training (accelerate), async-inference (grpcio, protobuf, matplotlib) and pi (scipy) parts import.
-# torchcodec is left out (LeRobot then decodes videos with PyAV), and so are wandb and the robot SDKs.
+# torchcodec is left out (LeRobot then decodes videos with PyAV), and so are wandb and the robot SDKs. Two pins
+# differ from LeRobot's: transformers 5.27.1 (contextvla's SigLIP layout, as in .venv) and PyAV 17 (contextvla's
+# decoder passes `threads`; LeRobot's PyAV path works with it).
 LEROBOT_PYTHON ?= python3.12
 LEROBOT_ENV ?= $(or $(CONTEXTVLA_LEROBOT_ENV),.side/lerobot061)
 LEROBOT_PIP := PIP_CONSTRAINT= $(LEROBOT_ENV)/bin/python -m pip
