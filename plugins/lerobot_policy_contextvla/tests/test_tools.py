@@ -97,8 +97,8 @@ def test_async_inference_policy_server_and_robot_client(trained, tmp_path):
     port = 18000 + os.getpid() % 1000
     log = tmp_path / "episodes.jsonl"
     server = subprocess.Popen([sys.executable, "-m", "lerobot_policy_contextvla.async_server", "--host=127.0.0.1",
-                               f"--port={port}", "--fps=20"], env=ENV, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
+                               f"--port={port}", "--fps=20"], env=ENV, stdout=subprocess.PIPE, cwd=tmp_path,
+                              stderr=subprocess.STDOUT, text=True, start_new_session=True)  # logs/ goes to cwd
     client = None
     try:
         time.sleep(5)
@@ -107,7 +107,7 @@ def test_async_inference_policy_server_and_robot_client(trained, tmp_path):
                                    f"--pretrained_name_or_path={trained}", "--policy_device=cpu",
                                    "--robot.type=contextvla_sim", "--robot.image_size=32", "--robot.max_episode_steps=6",
                                    f"--robot.log_path={log}", "--actions_per_chunk=4", "--chunk_size_threshold=0.5",
-                                   "--fps=20", f"--task={TASK}"], env=ENV, stdout=subprocess.PIPE,
+                                   "--fps=20", f"--task={TASK}"], env=ENV, stdout=subprocess.PIPE, cwd=tmp_path,
                                   stderr=subprocess.STDOUT, text=True, start_new_session=True)
         deadline = time.time() + 240
         while time.time() < deadline and not (log.is_file() and len(log.read_text().splitlines()) >= 2):
