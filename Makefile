@@ -55,6 +55,9 @@ $(LEROBOT_STAMP): pyproject.toml plugins/lerobot_policy_contextvla/pyproject.tom
 	    "setuptools>=71,<82" pyyaml "datasets>=4.8,<5" "pandas>=2,<3" "pyarrow>=21,<30" "av==17.0.0" "jsonlines>=4,<5" \
 	    "accelerate>=1.14,<2" "grpcio>=1.73.1,<2" "protobuf>=6.31.1,<8" "matplotlib>=3.10.3,<4" "scipy>=1.14,<2" \
 	    "deepdiff>=7.0.1,<9" "pyserial>=3.5,<4" tokenizers "mujoco>=3.3,<4" "websockets>=13" "msgpack>=1.0" "pytest>=8"
+	# transformers 5.27 needs huggingface-hub>=2.4; datasets 4.8 declares <2 (and the step above pulled it back to 1.x)
+	# but LeRobot's dataset reads local directories and the hub the same way with 2.x
+	$(LEROBOT_PIP) install -q "huggingface-hub>=2.4,<3"
 	# the project and the plugin, editable; their dependencies are all above (no second torch)
 	$(LEROBOT_PIP) install -q --no-deps -e . -e plugins/lerobot_policy_contextvla
 	# LeRobot's own pi0 (the parity references) needs its pinned transformers (<5.6, with huggingface-hub<2), while
