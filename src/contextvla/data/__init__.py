@@ -5,9 +5,10 @@ follow LeRobot's layout exactly so LeRobot's own reader opens them.
 """
 
 from .compat import check_compatible, compatibility_problems
-from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError
+from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError, SampleError
 from .reader import DatasetMeta, LeRobotDataset, resolve_root
 from .stats import RunningStats, compute_stats
+from .verify import Report, verify_dataset
 from .windows import MultiFrameDataset, chunk_deltas, clamp_window, frame_deltas
 from .writer import LeRobotWriter
 
@@ -19,7 +20,9 @@ __all__ = [
     "LeRobotDataset",
     "LeRobotWriter",
     "MultiFrameDataset",
+    "Report",
     "RunningStats",
+    "SampleError",
     "check_compatible",
     "chunk_deltas",
     "clamp_window",
@@ -27,4 +30,5 @@ __all__ = [
     "compute_stats",
     "frame_deltas",
     "resolve_root",
+    "verify_dataset",
 ]

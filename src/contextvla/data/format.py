@@ -74,6 +74,25 @@ class DatasetFormatError(ValueError):
     """The dataset on disk is not a LeRobot v3.0 dataset we can read (or is inconsistent)."""
 
 
+class SampleError(RuntimeError):
+    """Loading one item failed; the message names the item, its episode and frame, and its files.
+
+    Raised from a DataLoader worker it reaches the training process as the same type, with the
+    message (the attributes are kept only in the process that raised it)."""
+
+    def __init__(self, message: str, *, index: int | None = None, episode: int | None = None,
+                 frame: int | None = None, files: list[str] | None = None):
+        super().__init__(message)
+        self.index, self.episode, self.frame, self.files = index, episode, frame, list(files or [])
+
+    def __reduce__(self):  # picklable with its attributes (DataLoader workers, multiprocessing)
+        return (_rebuild_sample_error, (str(self), self.index, self.episode, self.frame, self.files))
+
+
+def _rebuild_sample_error(message, index, episode, frame, files) -> "SampleError":
+    return SampleError(message, index=index, episode=episode, frame=frame, files=files)
+
+
 def chunk_file(index: int, chunks_size: int) -> tuple[int, int]:
     """(chunk_index, file_index) of the ``index``-th file of a kind (files fill chunks in order)."""
     return index // chunks_size, index % chunks_size

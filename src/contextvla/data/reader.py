@@ -60,8 +60,9 @@ def _download(repo_id: str, revision: str | None, allow_patterns: Sequence[str] 
     raise FileNotFoundError(f"hub dataset {repo_id!r} has no revision {revisions}: {last}")
 
 
-def _read_parquet_dir(directory: Path, columns: Sequence[str] | None = None) -> pa.Table:
-    paths = sorted(directory.glob("chunk-*/file-*.parquet"))
+def _read_parquet_dir(directory: Path, columns: Sequence[str] | None = None,
+                      paths: Sequence[Path] | None = None) -> pa.Table:
+    paths = sorted(directory.glob("chunk-*/file-*.parquet")) if paths is None else sorted(paths)
     if not paths:
         raise FileNotFoundError(f"no parquet files in {directory} (expected chunk-NNN/file-NNN.parquet)")
     tables = [pq.read_table(p, columns=list(columns) if columns is not None else None, memory_map=True)
@@ -274,8 +275,10 @@ class LeRobotDataset(Dataset):
         image_keys = [k for k in self.keys if meta.features[k].get("dtype") == "image"]
         needed = list(dict.fromkeys(numeric + ["index", "episode_index", "frame_index", "timestamp", "task_index"]))
         data_dir = self.root / fmt.DATA_DIR
+        # a subset of episodes reads only its own files (a damaged file of a skipped episode is never opened)
+        files = self._data_files(episodes) if episodes is not None else None
         try:
-            table = _read_parquet_dir(data_dir, columns=needed)
+            table = _read_parquet_dir(data_dir, columns=needed, paths=files)
         except (pa.ArrowInvalid, KeyError) as e:
             raise fmt.DatasetFormatError(f"{data_dir}: could not read columns {needed}: {e}") from e
         index = column_to_numpy(table.column("index")).astype(np.int64)
@@ -288,7 +291,7 @@ class LeRobotDataset(Dataset):
         self._columns = {k: np.array(column_to_numpy(table.column(k))) for k in needed}
         self._images = {}  # image (PNG-in-parquet) features: the encoded bytes per row
         if image_keys:
-            images = _read_parquet_dir(data_dir, columns=["index", *image_keys])
+            images = _read_parquet_dir(data_dir, columns=["index", *image_keys], paths=files)
             images = images.take(pa.array(np.argsort(column_to_numpy(images.column("index")), kind="stable")))
             for k in image_keys:
                 col = images.column(k).combine_chunks()
@@ -322,6 +325,26 @@ class LeRobotDataset(Dataset):
                 if not path.is_file():
                     raise FileNotFoundError(f"video file missing for {key!r}, episode {e}: {path}")
                 self._video_path[key, e] = path
+
+    def _data_files(self, episodes: Sequence[int]) -> list[Path] | None:
+        """The data files holding ``episodes`` (None when meta/episodes does not say)."""
+        eps = self.meta.episodes
+        if "data/chunk_index" not in eps or "data/file_index" not in eps:
+            return None
+        want = {int(e) for e in episodes}
+        files = {(int(c), int(f)) for e, c, f in zip(eps["episode_index"], eps["data/chunk_index"],
+                                                    eps["data/file_index"]) if int(e) in want}
+        return [self.root / fmt.data_path(self.meta.info, c, f) for c, f in sorted(files)] or None
+
+    def sample_files(self, row: int) -> list[str]:
+        """The files an item at data row ``row`` reads (its data file and its videos)."""
+        ep = int(self._columns["episode_index"][row])
+        out = []
+        files = self._data_files([ep])
+        if files:
+            out.append(str(files[0]))
+        out += [str(self._video_path[k, ep]) for k in self.video_keys if (k, ep) in self._video_path]
+        return out
 
     # ------------------------------------------------------------------------------------------
     def __len__(self) -> int:

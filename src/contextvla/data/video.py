@@ -215,3 +215,36 @@ def _decode_range(dec: _Decoder, path: str, targets: np.ndarray, first: int, las
         raise ValueError(f"could not decode frames at {[m / fps for m in missing]} s from {path} "
                          f"(tolerance {tolerance_s} s); the file may be truncated or its timestamps off-grid")
     return out
+
+
+def scan_frames(path: str | Path, fps: int) -> dict:
+    """Decode every frame of ``path`` packet by packet, going on past errors (``dataset verify --deep``).
+
+    Returns ``{"seen": frame numbers decoded, "corrupt": those FFmpeg flags as corrupt, "failed":
+    {frame number: error} for packets that did not decode, "stopped": the demuxer's error or None}``;
+    frame numbers are ``round(pts * fps)`` in the file."""
+    seen: set[int] = set()
+    corrupt: set[int] = set()
+    failed: dict[int, str] = {}
+    stopped = None
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.codec_context.thread_count = 1
+        tb = float(stream.time_base)
+        try:
+            for packet in container.demux(stream):
+                try:
+                    decoded = packet.decode()
+                except av.error.FFmpegError as e:
+                    if packet.pts is not None:
+                        failed[int(round(packet.pts * tb * fps))] = str(e)
+                    continue
+                for frame in decoded:
+                    if frame.pts is not None:
+                        n = int(round(frame.pts * tb * fps))
+                        seen.add(n)
+                        if frame.is_corrupt:
+                            corrupt.add(n)
+        except av.error.FFmpegError as e:  # the demuxer gave up: the frames after this one are missing
+            stopped = str(e)
+    return {"seen": seen, "corrupt": corrupt, "failed": failed, "stopped": stopped}

@@ -122,9 +122,32 @@ class MultiFrameDataset(Dataset):
         return {"frames": clamp_window(row, self._frame_deltas, start, end),
                 "action": clamp_window(row, self._chunk_deltas, start, end)}
 
+    def sample_info(self, idx: int) -> dict[str, Any]:
+        """Where sample ``idx`` comes from: dataset ``index``, ``episode_index``, ``frame_index``, ``files``."""
+        base = self.base
+        row = int(base._rows[idx])
+        cols = base._columns
+        return {"sample": int(idx), "index": int(cols["index"][row]), "episode_index": int(cols["episode_index"][row]),
+                "frame_index": int(cols["frame_index"][row]), "files": base.sample_files(row)}
+
     def __getitem__(self, idx: int) -> dict[str, Any]:
         if not -len(self) <= idx < len(self):
             raise IndexError(f"index {idx} out of range for a dataset of {len(self)} samples")
+        try:
+            return self._item(idx)
+        except Exception as e:  # name the item: a failure in a DataLoader worker reaches the trainer with this text
+            try:
+                where = self.sample_info(idx)
+            except Exception:  # pragma: no cover - the bookkeeping itself is broken
+                raise e from None
+            raise fmt.SampleError(
+                f"loading sample {where['sample']} (episode {where['episode_index']}, frame {where['frame_index']}, "
+                f"dataset index {where['index']}) failed: {type(e).__name__}: {e} "
+                f"(files: {', '.join(where['files'])})",
+                index=where["index"], episode=where["episode_index"], frame=where["frame_index"],
+                files=where["files"]) from e
+
+    def _item(self, idx: int) -> dict[str, Any]:
         base = self.base
         cols = base._columns
         row = int(base._rows[idx])
