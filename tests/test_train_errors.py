@@ -54,8 +54,8 @@ def test_unset_dataset_path(tmp_path):
 
 
 def test_injected_nan_stops_at_its_step_and_keeps_good_checkpoints(data, tmp_path):
-    run = tmp_path / "run"
-    trainer = Trainer(cfg(data["good"], run)).setup()
+    run = tmp_path / "run"  # max_nonfinite_steps=1: stop at the first NaN step (one is skipped by default)
+    trainer = Trainer(cfg(data["good"], run, "max_nonfinite_steps=1")).setup()
     calls = {"n": 0}
 
     def poison(module, inputs, output):  # the 5th forward (= step 5, no accumulation) returns NaN

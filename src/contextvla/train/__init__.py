@@ -12,7 +12,9 @@ from typing import Any
 
 __all__ = [
     "TRAIN_PRESETS",
+    "CheckpointWriteError",
     "ConfigError",
+    "DataLoadError",
     "NonFiniteLossError",
     "TrainConfig",
     "TrainError",
@@ -26,7 +28,8 @@ __all__ = [
 _LAZY = {
     "ConfigError": ".config", "TrainConfig": ".config", "load_config": ".config",
     "TRAIN_PRESETS": ".presets",
-    "TrainError": ".setup", "NonFiniteLossError": ".setup",
+    "TrainError": ".setup", "NonFiniteLossError": ".setup", "DataLoadError": ".setup",
+    "CheckpointWriteError": ".setup",
     "Trainer": ".loop", "TrainResult": ".loop", "train": ".loop",
     "loader_vs_step": ".bench",
 }

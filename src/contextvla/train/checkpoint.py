@@ -13,9 +13,20 @@ opens it as it is)::
     trainer_state.json                             step, loss, lr, data position (human readable)
     train_config.yaml                              the resolved run config
 
-Atomicity: everything is written into ``checkpoints/.tmp-step_NNNNNNNN``, flushed to disk, then the
-directory is renamed to ``step_NNNNNNNN``. A directory named ``step_*`` is therefore always
-complete; a crash leaves at most a ``.tmp-*`` directory, removed by the next run.
+    manifest.json                                  size and sha256 of every other file (written last)
+
+Atomicity: everything is written into ``checkpoints/.tmp-step_NNNNNNNN`` (next to the target, same
+file system), the manifest last, every file and the directory fsync'ed, then the directory is
+renamed to ``step_NNNNNNNN`` and the parent fsync'ed. A directory named ``step_*`` is therefore
+always complete; a crash leaves at most a ``.tmp-*`` directory, removed by the next run. A write
+that fails (a full disk: ``ENOSPC``) removes its ``.tmp-*`` directory and raises
+:class:`~.setup.CheckpointWriteError` naming the step and the path; the previous checkpoint is
+untouched (old checkpoints are pruned only after a new one is complete).
+
+Resuming (:func:`select_resume`) checks the manifest (sizes and sha256; checkpoints written before
+manifests existed: the files are present and their headers parse) and takes the newest checkpoint
+that passes; a damaged newer one is named in a warning and moved to ``checkpoints/damaged-step_*``
+(kept for inspection, never pruned, never resumed from).
 """
 
 from __future__ import annotations
@@ -39,6 +50,8 @@ STATE_NAME = "training_state.pt"
 TRAINER_STATE_NAME = "trainer_state.json"
 EMA_NAME = "ema.safetensors"
 CONFIG_NAME = "train_config.yaml"
+MANIFEST_NAME = "manifest.json"
+DAMAGED_PREFIX = "damaged-"
 FORMAT_VERSION = 1
 _STEP_DIR = re.compile(r"^step_(\d{8,})$")
 
@@ -71,19 +84,127 @@ def is_checkpoint(path: str | Path) -> bool:
 
 
 def resolve_resume(resume: bool | str | Path | None, run_dir: Path) -> Path | None:
-    """``True``: the latest checkpoint of ``run_dir`` (None if there is none); a path: that checkpoint,
-    or the latest checkpoint of that run directory."""
+    """``True``: the latest good checkpoint of ``run_dir`` (None if there is none); a path: that checkpoint,
+    or the latest good checkpoint of that run directory (see :func:`select_resume`)."""
+    return select_resume(resume, run_dir)[0]
+
+
+def select_resume(resume: bool | str | Path | None, run_dir: Path) -> tuple[Path | None, list[str], list[Path]]:
+    """(checkpoint to resume from, warnings, damaged checkpoints newer than it).
+
+    A run directory (``resume=True``: ``run_dir``): the newest checkpoint whose files pass
+    :func:`checkpoint_problems`; the damaged newer ones are named in the warning (move them aside with
+    :func:`set_aside`). An explicit checkpoint directory must pass itself (ValueError otherwise).
+    Every checkpoint damaged: ValueError naming each."""
     if resume in (None, False):
-        return None
-    if resume is True:
-        return latest_checkpoint(run_dir)
-    p = Path(resume)
-    if is_checkpoint(p):
-        return p
-    latest = latest_checkpoint(p)
-    if latest is None:
-        raise FileNotFoundError(f"--resume {p}: neither a checkpoint directory nor a run directory with checkpoints")
-    return latest
+        return None, [], []
+    if resume is not True and is_checkpoint(resume):
+        problems = checkpoint_problems(Path(resume))
+        if problems:
+            raise ValueError(f"--resume {resume}: the checkpoint is damaged: {'; '.join(problems)} (resume from "
+                             "its run directory to fall back to the newest good checkpoint)")
+        return Path(resume), [], []
+    run = Path(run_dir) if resume is True else Path(resume)
+    ckpts = list_checkpoints(run)
+    if not ckpts:
+        if resume is True:
+            return None, [], []
+        raise FileNotFoundError(f"--resume {run}: neither a checkpoint directory nor a run directory with checkpoints")
+    damaged: list[tuple[Path, list[str]]] = []
+    for ckpt in reversed(ckpts):
+        problems = checkpoint_problems(ckpt)
+        if not problems:
+            notes = []
+            if damaged:
+                what = "; ".join(f"{p.name}: {', '.join(probs[:3])}" for p, probs in damaged)
+                notes.append(f"--resume: the latest checkpoint{'s' if len(damaged) > 1 else ''} "
+                             f"{', '.join(str(p) for p, _ in damaged)} {'are' if len(damaged) > 1 else 'is'} damaged "
+                             f"({what}); resuming from {ckpt} (step {_step_of(ckpt)}), the newest good one; the damaged "
+                             f"one(s) are moved to {DAMAGED_PREFIX}<name> next to it")
+            return ckpt, notes, [p for p, _ in damaged]
+        damaged.append((ckpt, problems))
+    raise ValueError(f"--resume: every checkpoint of {run} is damaged: "
+                     + "; ".join(f"{p}: {', '.join(probs[:3])}" for p, probs in damaged)
+                     + " (start the run over with overwrite=true)")
+
+
+def _step_of(ckpt: Path) -> int:
+    m = _STEP_DIR.match(ckpt.name)
+    return int(m.group(1)) if m else -1
+
+
+def set_aside(damaged: list[Path]) -> list[Path]:
+    """Rename damaged checkpoints to ``damaged-step_*`` (never listed, pruned or resumed from)."""
+    moved = []
+    for p in damaged:
+        target = p.with_name(DAMAGED_PREFIX + p.name)
+        n = 1
+        while target.exists():
+            target, n = p.with_name(f"{DAMAGED_PREFIX}{p.name}.{n}"), n + 1
+        if p.exists():
+            os.rename(p, target)
+            moved.append(target)
+    if moved:
+        _fsync_dir(moved[0].parent)
+    return moved
+
+
+def _sha256(path: Path) -> str:
+    from ..data.verify import sha256_file
+
+    return sha256_file(path)
+
+
+def write_manifest(directory: Path) -> dict[str, Any]:
+    """``manifest.json``: size and sha256 of every file under ``directory`` (relative paths)."""
+    files = {}
+    for path in sorted(Path(directory).rglob("*")):
+        if path.is_file() and path.name != MANIFEST_NAME:
+            rel = str(path.relative_to(directory))
+            files[rel] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+    manifest = {"format_version": 1, "files": files}
+    (Path(directory) / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1) + "\n")
+    return manifest
+
+
+def checkpoint_problems(ckpt: Path) -> list[str]:
+    """What is wrong with a checkpoint's files (empty: usable). With a manifest: every listed file is
+    present with its size and sha256. Without one (older checkpoints): the required files are present,
+    ``trainer_state.json`` parses, safetensors headers parse and ``training_state.pt`` loads."""
+    ckpt = Path(ckpt)
+    manifest_path = ckpt / MANIFEST_NAME
+    if manifest_path.is_file():
+        try:
+            files = json.loads(manifest_path.read_text())["files"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            return [f"{MANIFEST_NAME} is unreadable ({e})"]
+        problems = []
+        for rel, want in files.items():
+            path = ckpt / rel
+            if not path.is_file():
+                problems.append(f"{rel} is missing")
+            elif path.stat().st_size != want["bytes"]:
+                problems.append(f"{rel} is {path.stat().st_size} bytes, {want['bytes']} were written (truncated?)")
+            elif _sha256(path) != want["sha256"]:
+                problems.append(f"{rel}: sha256 differs from the one written (corrupted)")
+        return problems
+    problems = [f"{name} is missing" for name in (TRAINER_STATE_NAME, STATE_NAME) if not (ckpt / name).is_file()]
+    if problems:
+        return problems
+    try:
+        json.loads((ckpt / TRAINER_STATE_NAME).read_text())
+        torch.load(ckpt / STATE_NAME, map_location="cpu", weights_only=True)
+    except Exception as e:
+        return [f"cannot read the training state ({type(e).__name__}: {e})"]
+    from safetensors import safe_open
+
+    for path in sorted(ckpt.glob("*.safetensors")):
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                f.keys()
+        except Exception as e:
+            problems.append(f"{path.name} is unreadable ({type(e).__name__}: {e})")
+    return problems
 
 
 def clean_stale(run_dir: str | Path) -> None:
@@ -120,7 +241,7 @@ def _fsync_tree(root: Path) -> None:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-    _fsync_dir(root)
+        _fsync_dir(Path(dirpath))
 
 
 def _fsync_dir(path: Path) -> None:
@@ -176,42 +297,79 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
                     train_config: Any, optimizer_shard: dict[str, Any] | None = None,
                     ema_state: dict[str, torch.Tensor] | None = None,
                     model_state: dict[str, torch.Tensor] | None = None, drop_names: frozenset[str] = frozenset(),
-                    keep_last: int = 0, adapter: dict[str, Any] | None = None) -> Path:
-    """Write checkpoint ``step`` (every rank calls this; rank 0 writes the shared files)."""
+                    keep_last: int = 0, adapter: dict[str, Any] | None = None,
+                    any_failed: Callable[[bool], bool] | None = None, checksum: bool = True) -> Path:
+    """Write checkpoint ``step`` (every rank calls this; rank 0 writes the shared files).
+
+    ``any_failed(flag)``: True when ``flag`` is True on any rank (a collective; default: this
+    process's flag). A write error on any rank removes the temporary directory and raises
+    :class:`~.setup.CheckpointWriteError` on every rank; nothing else is touched."""
+    from .setup import CheckpointWriteError
+
+    any_failed = any_failed or (lambda flag: flag)
     root = Path(run_dir) / CHECKPOINTS_DIR
     name = step_dir_name(step)
     tmp, final = root / f".tmp-{name}", root / name
-    if is_main:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-    barrier()
-    torch.save(rng_state(), tmp / f"rng.rank{rank}.pt")
-    if optimizer_shard is not None:
-        torch.save(optimizer_shard, tmp / f"optimizer.rank{rank}.pt")
-    if is_main:
-        save_policy_dir(policy, tmp, model_state, drop_names, adapter)
-        if ema_state is not None:
-            save_file({k: v.detach().cpu().contiguous() for k, v in ema_state.items()}, str(tmp / EMA_NAME),
-                      metadata={"format": "pt"})
-        torch.save({"format_version": FORMAT_VERSION, **training_state}, tmp / STATE_NAME)
-        train_config.save(tmp / CONFIG_NAME)
-        (tmp / TRAINER_STATE_NAME).write_text(json.dumps({**trainer_state, "saved_at": time.time()}, indent=2) + "\n")
-    barrier()
-    if is_main:
-        _fsync_tree(tmp)
-        if final.exists():  # re-saving a step (resumed from an older checkpoint): swap, never leave none
-            trash = root / f".tmp-old-{name}"
-            shutil.rmtree(trash, ignore_errors=True)
-            os.rename(final, trash)
-            os.rename(tmp, final)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(tmp, final)
-        _fsync_dir(root)
-        if keep_last > 0:
-            for old in list_checkpoints(run_dir)[:-keep_last]:
-                shutil.rmtree(old, ignore_errors=True)
+    previous = latest_checkpoint(run_dir)
+    error: BaseException | None = None
+
+    def fail(e: BaseException | None) -> CheckpointWriteError:
+        if is_main:
+            shutil.rmtree(tmp, ignore_errors=True)  # give the space back; the previous checkpoint is untouched
+        why = f"{e.strerror or e} (errno {e.errno})" if isinstance(e, OSError) and e.errno else str(e or
+                                                                                              "another process failed")
+        return CheckpointWriteError(step, str(final), f"cannot write the checkpoint of step {step} to {final}: {why}; "
+                                    f"nothing of it was kept and training stopped after step {step}; the previous "
+                                    f"checkpoint {previous or '(none)'} is intact; free space and continue with "
+                                    "--resume")
+
+    try:
+        if is_main:
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir(parents=True)
+    except OSError as e:
+        error = e
+    if any_failed(error is not None):
+        raise fail(error)
+    try:
+        torch.save(rng_state(), tmp / f"rng.rank{rank}.pt")
+        if optimizer_shard is not None:
+            torch.save(optimizer_shard, tmp / f"optimizer.rank{rank}.pt")
+        if is_main:
+            save_policy_dir(policy, tmp, model_state, drop_names, adapter)
+            if ema_state is not None:
+                save_file({k: v.detach().cpu().contiguous() for k, v in ema_state.items()}, str(tmp / EMA_NAME),
+                          metadata={"format": "pt"})
+            torch.save({"format_version": FORMAT_VERSION, **training_state}, tmp / STATE_NAME)
+            train_config.save(tmp / CONFIG_NAME)
+            (tmp / TRAINER_STATE_NAME).write_text(json.dumps({**trainer_state, "saved_at": time.time()}, indent=2)
+                                                  + "\n")
+    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError (its zip writer)
+        error = e
+    if any_failed(error is not None):
+        raise fail(error)
+    try:
+        if is_main:
+            if checksum:
+                write_manifest(tmp)
+            _fsync_tree(tmp)
+            if final.exists():  # re-saving a step (resumed from an older checkpoint): swap, never leave none
+                trash = root / f".tmp-old-{name}"
+                shutil.rmtree(trash, ignore_errors=True)
+                os.rename(final, trash)
+                os.rename(tmp, final)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.rename(tmp, final)
+            _fsync_dir(root)
+    except OSError as e:
+        error = e
+    if any_failed(error is not None):
+        raise fail(error)
+    if is_main and keep_last > 0:
+        for old in list_checkpoints(run_dir)[:-keep_last]:
+            shutil.rmtree(old, ignore_errors=True)
     barrier()
     return final
 

@@ -7,7 +7,11 @@
     torchrun --nproc_per_node 4 -m contextvla train --config cfg.yaml     # or: accelerate launch -m contextvla ...
 
 The resolved config is written to ``<run>/train_config.yaml``. Exit status: 0 done, 2 bad
-config / dataset (nothing trained), 3 NaN/inf loss (stopped; earlier checkpoints are intact).
+config / dataset (nothing trained; a dataset that fails the start-up check prints its report),
+3 NaN/inf loss or gradient ``max_nonfinite_steps`` steps in a row (stopped; the offending batches
+are in ``<run>/nonfinite_batches.json``), 4 a batch could not be loaded (the error names its
+samples), 5 a checkpoint could not be written (full disk; the previous one is intact). Earlier
+checkpoints are intact in every case (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ def _config(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from .config import ConfigError
-    from .setup import NonFiniteLossError, TrainError
+    from .setup import CheckpointWriteError, DataLoadError, NonFiniteLossError, TrainError
 
     if isinstance(args.resume, str) and "=" in args.resume and not Path(args.resume).exists():
         # `--resume steps=30`: argparse took the first override for --resume's optional PATH
@@ -71,9 +75,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = Trainer(cfg, resume=args.resume).train(until_step=args.until_step)
-    except NonFiniteLossError as e:
+    except (NonFiniteLossError, DataLoadError, CheckpointWriteError) as e:
         print(f"contextvla train: error: {e}", file=sys.stderr)
-        return 3
+        return 3 if isinstance(e, NonFiniteLossError) else 4 if isinstance(e, DataLoadError) else 5
     except TrainError as e:
         print(f"contextvla train: error: {e}", file=sys.stderr)
         if os.environ.get("CONTEXTVLA_DEBUG"):

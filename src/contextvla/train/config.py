@@ -69,6 +69,9 @@ class DataConfig:
     shuffle: bool = True
     pin_memory: bool | None = None  # None = on CUDA only
     prefetch_factor: int = 2
+    loader_timeout_s: float = 0.0  # > 0: a DataLoader worker silent this long stops the run, naming the batch
+    verify: bool = True  # check the dataset (`contextvla dataset verify`, cheap level) before building the model
+    skip_bad_episodes: bool = False  # train without the episodes that check finds errors in (instead of refusing)
     conventions: DatasetConventionsConfig = field(default_factory=DatasetConventionsConfig)
 
 
@@ -141,6 +144,7 @@ class CheckpointConfig:
     every: int = 1000  # optimizer steps between checkpoints (0 = only at the end / on stop)
     keep_last: int = 3  # complete checkpoints kept (older ones are deleted); 0 = keep all
     save_final: bool = True  # write <run>/final (the policy, EMA weights if enabled)
+    checksum: bool = True  # manifest.json with each file's sha256, checked before a checkpoint is resumed from
 
 
 @dataclass
@@ -182,6 +186,8 @@ class TrainConfig:
     batch_size: int = 32  # global effective batch per optimizer step (all processes, all micro-batches)
     grad_accum_steps: int = 1
     grad_clip_norm: float | None = 1.0  # None = no clipping (the norm is still logged)
+    # a NaN/inf loss or gradient skips that optimizer step (counted in the metrics); this many in a row stop the run
+    max_nonfinite_steps: int = 5
     precision: str = "auto"  # auto (bf16 autocast on CUDA when supported, else fp32) | fp32 | bf16
     gradient_checkpointing: bool = False
     device: str = "auto"  # auto | cpu | cuda
@@ -257,6 +263,10 @@ class TrainConfig:
                 if part["rank"] < 1 or part["alpha"] <= 0 or not 0.0 <= part["dropout"] < 1.0:
                     bad(f"lora.{name}: rank={part['rank']} must be >= 1, alpha={part['alpha']} > 0, "
                         f"dropout={part['dropout']} in [0, 1)")
+        if self.max_nonfinite_steps < 1:
+            bad(f"max_nonfinite_steps={self.max_nonfinite_steps} must be >= 1 (1 = stop at the first NaN/inf step)")
+        if self.dataset.loader_timeout_s < 0:
+            bad(f"dataset.loader_timeout_s={self.dataset.loader_timeout_s} must be >= 0 (0 = no timeout)")
         if self.dataset.num_workers < 0:
             bad(f"dataset.num_workers={self.dataset.num_workers} must be >= 0")
         if len(tuple(self.optimizer.betas)) != 2:

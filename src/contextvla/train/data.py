@@ -71,11 +71,11 @@ class BatchStream:
     """An endless iterator of this rank's batches starting at a global position; tracks the position."""
 
     def __init__(self, dataset: Dataset, sampler: ShardedBatchSampler, *, num_workers: int = 0,
-                 pin_memory: bool = False, prefetch_factor: int = 2, start: int = 0):
+                 pin_memory: bool = False, prefetch_factor: int = 2, start: int = 0, timeout: float = 0.0):
         self.sampler = sampler
         kwargs: dict[str, Any] = {}
         if num_workers > 0:
-            kwargs.update(persistent_workers=True, prefetch_factor=prefetch_factor)
+            kwargs.update(persistent_workers=True, prefetch_factor=prefetch_factor, timeout=float(timeout))
         self.loader = DataLoader(dataset, batch_sampler=sampler, num_workers=num_workers, pin_memory=pin_memory,
                                  collate_fn=default_collate, **kwargs)
         self.position = int(start)

@@ -70,8 +70,8 @@ class TrainLogger:
             self._bar.update(1)
             self._bar.set_postfix(loss=f"{metrics['loss']:.4g}", lr=f"{metrics['lr']:.3g}",
                                   refresh=False)
-        if step % self.every and step != self.total_steps:
-            return
+        if step % self.every and step != self.total_steps and not metrics.get("skipped"):
+            return  # a skipped (NaN/inf) step is always recorded
         record = {"step": step, **{k: float(v) for k, v in metrics.items()}}
         self._metrics.write(json.dumps(record) + "\n")
         self._metrics.flush()

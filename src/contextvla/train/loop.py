@@ -8,10 +8,15 @@ dropout of a step do not depend on what ran before. With the weights, optimizer,
 data position restored from a checkpoint, a resumed run repeats the uninterrupted one bit for bit
 (on the same hardware and software; ``tests/test_train_resume.py`` checks it on CPU).
 
-Failure behavior: bad configs and dataset/policy disagreements raise :class:`TrainError` in
-:meth:`Trainer.setup`, before any step. A NaN/inf loss or gradient is detected on all ranks
-before the optimizer step and raises :class:`NonFiniteLossError` naming the step; weights are
-checked finite before every save, so no checkpoint holds a corrupted model.
+Failure behavior (``docs/reliability.md``): bad configs, dataset/policy disagreements and a dataset
+that fails the cheap ``dataset verify`` check raise :class:`TrainError` in :meth:`Trainer.setup`,
+before the model is built. A NaN/inf loss or gradient is detected on all ranks before the optimizer
+step, which is then skipped and counted; ``max_nonfinite_steps`` in a row raise
+:class:`NonFiniteLossError` naming the step and the offending batches (:mod:`.faults`). Weights are
+checked finite before every save, so no checkpoint holds a corrupted model. A batch that cannot be
+loaded raises :class:`DataLoadError` naming its samples; a checkpoint that cannot be written
+(full disk) raises :class:`CheckpointWriteError` and leaves the previous one intact; ``--resume``
+skips damaged checkpoints (checksums in each checkpoint's manifest) and says so.
 """
 
 from __future__ import annotations
@@ -35,12 +40,15 @@ import torch
 from torch.utils.data import Dataset
 
 from . import checkpoint as ckpt_io
+from . import faults
 from ..data.features import describe as describe_features
 from .config import ConfigError, TrainConfig
 from .data import BatchStream, ShardedBatchSampler, mix_seed
 from .ema import EMA
 from .logging import TrainLogger
 from .setup import (
+    CheckpointWriteError,
+    DataLoadError,
     NonFiniteLossError,
     TrainError,
     apply_freeze,
@@ -75,6 +83,7 @@ class TrainResult:
     seconds: float
     world_size: int
     ranks_agree: bool | None  # DDP: all ranks ended with identical weights (None: not checked)
+    nonfinite_steps: int = 0  # optimizer steps skipped for a NaN/inf loss or gradient
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -138,12 +147,21 @@ class Trainer:
         except ValueError as e:
             raise TrainError(str(e)) from e
         self.run_dir = cfg.run_dir()
-        resume_from = ckpt_io.resolve_resume(self.resume, self.run_dir)
+        try:  # every rank picks the same checkpoint (the newest whose checksums hold); rank 0 moves damaged ones aside
+            resume_from, notes, damaged = ckpt_io.select_resume(self.resume, self.run_dir)
+        except (FileNotFoundError, ValueError) as e:
+            raise TrainError(str(e)) from e
+        if self.is_main:
+            for note in notes:
+                warnings.warn(note)
         if self.resume is True and resume_from is None and self.is_main:
             warnings.warn(f"--resume: {self.run_dir} has no checkpoint yet; starting from step 0")
         if resume_from is None and ckpt_io.list_checkpoints(self.run_dir) and not cfg.overwrite:
             raise TrainError(f"{self.run_dir} already has checkpoints; pass --resume to continue that run, "
                              "overwrite=true to start it over, or choose another output_dir")
+        acc.wait_for_everyone()
+        if self.is_main:
+            ckpt_io.set_aside(damaged)
         if self.is_main:
             if resume_from is None and cfg.overwrite:
                 for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, BASE_DIR, "tensorboard", "rank_logs"):
@@ -180,7 +198,9 @@ class Trainer:
             if stats is None:
                 stats = getattr(self._dataset_arg, "stats", None)
         else:
-            self.dataset, stats = build_dataset(cfg, self.policy_config, self._stats_arg, meta)
+            episodes, notes = faults.verify_for_run(cfg, meta, self.policy_config)  # cheap check, model not built yet
+            self.notices += notes
+            self.dataset, stats = build_dataset(cfg, self.policy_config, self._stats_arg, meta, episodes=episodes)
         self.policy_config = adopt_dataset_conventions(self.policy_config, self.dataset)
         if resume_from is not None and (resume_from / "stats.json").is_file():
             saved = json.loads((resume_from / "stats.json").read_text())  # the stats the run trained with
@@ -369,22 +389,27 @@ class Trainer:
 
     def train_step(self, step: int, next_batch: Callable[[], dict[str, Any]]) -> dict[str, float]:
         """Run optimizer step ``step + 1`` (``step`` steps are done) on ``grad_accum_steps`` batches
-        from ``next_batch``; returns its metrics. Raises NonFiniteLossError before updating on NaN."""
+        from ``next_batch``; returns its metrics. A NaN/inf loss or gradient norm (on any rank) skips
+        the update: no optimizer or EMA step (the lr schedule moves on), ``metrics["skipped"]`` = 1 and
+        ``metrics["nonfinite"]`` describes it (see :class:`.faults.NonFiniteSteps`)."""
         cfg, acc = self.cfg, self.accelerator
         accum = cfg.grad_accum_steps
         self.model.train()
         loss_sum = torch.zeros((), device=acc.device)
         bad = torch.zeros((), device=acc.device)
         data_time = 0.0
+        values, where = [], []
         for micro in range(accum):
             t0 = time.perf_counter()
             batch = next_batch()
             data_time += time.perf_counter() - t0
+            where.append({"micro": micro, **faults.batch_where(batch)})
             self._seed(step, micro)
             sync = micro == accum - 1 or self.world_size == 1
             with self._no_sync(sync), acc.autocast() if self.own_fsdp else nullcontext():
                 loss, _ = self.model(batch)
                 value = loss.detach().float()
+                values.append(value)
                 bad += (~torch.isfinite(value)).float()
                 loss_sum += torch.nan_to_num(value, nan=0.0, posinf=0.0, neginf=0.0)
                 acc.backward(loss / accum)
@@ -392,25 +417,38 @@ class Trainer:
         if self.world_size > 1:
             reduced = acc.reduce(reduced, reduction="sum")
         mean_loss = float(reduced[0]) / self.world_size
+        reason = None
         if float(reduced[1]) > 0:
-            raise NonFiniteLossError(step + 1, f"the loss is NaN/inf at step {step + 1} of {cfg.steps} "
-                                     f"({int(reduced[1])} micro-batch(es)); training stopped, this step was not "
-                                     f"applied or saved (last checkpoint: {self.last_checkpoint or 'none'})")
-        max_norm = cfg.grad_clip_norm if cfg.grad_clip_norm is not None else float("inf")
-        norm = acc.clip_grad_norm_(self.model.parameters(), max_norm)
-        grad_norm = float(norm.full_tensor() if hasattr(norm, "full_tensor") else norm)  # FSDP2: a DTensor
-        if not np.isfinite(grad_norm):
-            raise NonFiniteLossError(step + 1, f"the gradient norm is {grad_norm} at step {step + 1} of {cfg.steps}; "
-                                     "training stopped, this step was not applied or saved "
-                                     f"(last checkpoint: {self.last_checkpoint or 'none'})")
+            reason = "the loss is NaN/inf"
+            grad_norm = float("nan")
+        else:
+            max_norm = cfg.grad_clip_norm if cfg.grad_clip_norm is not None else float("inf")
+            norm = acc.clip_grad_norm_(self.model.parameters(), max_norm)
+            grad_norm = float(norm.full_tensor() if hasattr(norm, "full_tensor") else norm)  # FSDP2: a DTensor
+            if not np.isfinite(grad_norm):
+                reason = f"the gradient norm is {grad_norm}"
         lr = self.optimizer.param_groups[0]["lr"]
+        metrics = {"loss": mean_loss, "lr": lr, "grad_norm": grad_norm, "data_time": data_time, "skipped": 0.0}
+        if reason is not None:  # no update; the gradients are dropped
+            self.optimizer.zero_grad(set_to_none=True)
+            with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
+                warnings.simplefilter("ignore", UserWarning)
+                self.scheduler.step()
+            losses = [float(v) for v in values]
+            for w, v in zip(where, losses):
+                w["loss"] = v
+            offending = [w for w in where if not np.isfinite(w["loss"])] or where
+            metrics.update(loss=float("nan") if float(reduced[1]) > 0 else mean_loss, skipped=1.0,
+                           nonfinite={"reason": reason, "grad_norm": grad_norm, "nonfinite_micro_batches":
+                                      int(reduced[1]), "micro_batches": offending})
+            return metrics
         self.optimizer.step()
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         if self.ema is not None and (step + 1) % cfg.ema.update_every == 0:
             self.ema.update(self.policy)
         self.last_loss = mean_loss
-        return {"loss": mean_loss, "lr": lr, "grad_norm": grad_norm, "data_time": data_time}
+        return metrics
 
     # ------------------------------------------------------------------------------------------
     # the loop
@@ -434,23 +472,36 @@ class Trainer:
         stream = BatchStream(self.dataset, self.sampler, num_workers=cfg.dataset.num_workers,
                              pin_memory=bool(cfg.dataset.pin_memory if cfg.dataset.pin_memory is not None
                                              else acc.device.type == "cuda"),
-                             prefetch_factor=cfg.dataset.prefetch_factor, start=self.data_position)
+                             prefetch_factor=cfg.dataset.prefetch_factor, start=self.data_position,
+                             timeout=cfg.dataset.loader_timeout_s)
         rank_log = self._open_rank_log()
         saved_at = self.start_step if self.resumed_from is not None else -1
 
         def next_batch() -> dict[str, Any]:
             position = stream.position
-            batch = next(stream)
+            try:
+                batch = next(stream)
+            except Exception as e:  # name the step, the batch and its samples instead of a bare traceback
+                raise faults.data_load_error(e, step + 1, position, self.sampler, self.dataset) from e
             if rank_log is not None:
                 idx = batch["index"].tolist() if "index" in batch else None
                 rank_log.write(json.dumps({"step": step + 1, "position": position, "index": idx}) + "\n")
             return batch
 
+        nonfinite = self.nonfinite = faults.NonFiniteSteps(cfg.max_nonfinite_steps, self.run_dir, self.rank,
+                                                           self.world_size)
         try:
             window_t, window_n = time.perf_counter(), 0
             while step < end:
                 metrics = self.train_step(step, next_batch)
                 step += 1
+                record = metrics.pop("nonfinite", None)
+                if record is None:
+                    nonfinite.ok()
+                else:
+                    logger.message("contextvla train: " + nonfinite.skipped(step, cfg.steps, record,
+                                                                            self.last_checkpoint))
+                metrics["nonfinite_steps"] = float(nonfinite.total)
                 self.data_position = stream.position
                 window_n += 1
                 now = time.perf_counter()
@@ -465,8 +516,8 @@ class Trainer:
             if step > saved_at:
                 self.save_checkpoint(step)
             final_dir = self.save_final() if step >= cfg.steps and cfg.checkpoint.save_final else None
-        except NonFiniteLossError as e:
-            logger.message(f"contextvla train: {e}")
+        except (NonFiniteLossError, DataLoadError, CheckpointWriteError) as e:
+            logger.message(f"contextvla train: error: {e}")
             raise
         finally:
             logger.close()
@@ -479,7 +530,8 @@ class Trainer:
         result = TrainResult(run_dir=str(self.run_dir), step=step, loss=self.last_loss,
                              final_dir=str(final_dir) if final_dir else None,
                              last_checkpoint=str(self.last_checkpoint) if self.last_checkpoint else None,
-                             seconds=time.perf_counter() - t_start, world_size=self.world_size, ranks_agree=agree)
+                             seconds=time.perf_counter() - t_start, world_size=self.world_size, ranks_agree=agree,
+                             nonfinite_steps=nonfinite.total)
         if self.is_main:
             (self.run_dir / "result.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
         return result
@@ -522,24 +574,50 @@ class Trainer:
             barrier=acc.wait_for_everyone, training_state=training_state, trainer_state=trainer_state,
             train_config=self.cfg, optimizer_shard=self._optimizer_shard(),
             ema_state=self.ema.state_dict() if self.ema is not None else None, model_state=model_state,
-            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last, adapter=self.adapter_meta)
+            drop_names=self.tied, keep_last=self.cfg.checkpoint.keep_last, adapter=self.adapter_meta,
+            any_failed=self._any_rank, checksum=self.cfg.checkpoint.checksum)
         self.last_checkpoint = path
         return path
+
+    def _any_rank(self, flag: bool) -> bool:
+        """True when ``flag`` is True on any rank (a collective: every rank calls it)."""
+        if self.world_size == 1:
+            return bool(flag)
+        t = torch.tensor([1.0 if flag else 0.0], device=self.accelerator.device)
+        return float(self.accelerator.reduce(t, reduction="sum")) > 0
 
     def save_final(self) -> Path:
         """``<run>/final``: the policy (EMA weights when enabled), written atomically."""
         acc = self.accelerator
         final, tmp = self.run_dir / FINAL_DIR, self.run_dir / f".tmp-{FINAL_DIR}"
         ctx = self.ema.applied(self.policy) if self.ema is not None else nullcontext()
+        error = None
         with ctx:
             model_state = self._state_dict()
             if self.is_main:
-                shutil.rmtree(tmp, ignore_errors=True)
-                ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied, self.adapter_meta)
-                self.cfg.save(tmp / ckpt_io.CONFIG_NAME)
-                if final.exists():
-                    shutil.rmtree(final)
-                os.rename(tmp, final)
+                try:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied, self.adapter_meta)
+                    self.cfg.save(tmp / ckpt_io.CONFIG_NAME)
+                    if self.cfg.checkpoint.checksum:
+                        ckpt_io.write_manifest(tmp)
+                    ckpt_io._fsync_tree(tmp)
+                    trash = self.run_dir / f".tmp-old-{FINAL_DIR}"
+                    if final.exists():  # swap: there is always a complete final/ (old or new)
+                        shutil.rmtree(trash, ignore_errors=True)
+                        os.rename(final, trash)
+                    os.rename(tmp, final)
+                    shutil.rmtree(trash, ignore_errors=True)
+                    ckpt_io._fsync_dir(self.run_dir)
+                except (OSError, RuntimeError) as e:
+                    error = e
+                    shutil.rmtree(tmp, ignore_errors=True)
+        if self._any_rank(error is not None):
+            why = f"{error.strerror or error} (errno {error.errno})" if isinstance(error, OSError) and error.errno \
+                else str(error or "rank 0 failed")
+            raise CheckpointWriteError(self.cfg.steps, str(final), f"cannot write {final}: {why}; the last checkpoint "
+                                       f"{self.last_checkpoint or '(none)'} is intact and holds the same weights "
+                                       "(continue with --resume to write final/ again)")
         acc.wait_for_everyone()
         return final
 

@@ -27,6 +27,22 @@ class NonFiniteLossError(TrainError):
         self.step = step
 
 
+class DataLoadError(TrainError):
+    """Loading a batch failed during training (``step``); the message names the samples, episodes, frames, files."""
+
+    def __init__(self, step: int, message: str):
+        super().__init__(message)
+        self.step = step
+
+
+class CheckpointWriteError(TrainError):
+    """A checkpoint (or ``final/``) could not be written (full disk, ...); the previous one is intact."""
+
+    def __init__(self, step: int, path: str, message: str):
+        super().__init__(message)
+        self.step, self.path = step, path
+
+
 # ----------------------------------------------------------------------------------------------
 # accelerator
 # ----------------------------------------------------------------------------------------------
@@ -116,8 +132,11 @@ def open_dataset(cfg: TrainConfig):
         meta = DatasetMeta(d.path, d.revision)
     except FileNotFoundError as e:
         raise TrainError(f"dataset {d.path!r}: {e}") from e
-    except (DatasetFormatError, ValueError, KeyError) as e:
-        raise TrainError(f"dataset {d.path!r} is not a readable LeRobot v3.0 dataset: {e}") from e
+    except (DatasetFormatError, ValueError, KeyError, OSError) as e:
+        from .faults import unreadable_report
+
+        raise TrainError(f"dataset {d.path!r} is not a readable LeRobot v3.0 dataset: {e}"
+                         f"{unreadable_report(d.path)}") from e
     try:
         declared = declare(meta, dataclasses.asdict(d.conventions))
     except ValueError as e:
@@ -140,9 +159,11 @@ def pretrained_features(policy_config: Any, meta: Any, cfg: TrainConfig) -> dict
         raise TrainError(str(e)) from e
 
 
-def build_dataset(cfg: TrainConfig, policy_config: Any, stats_override: dict | None = None, meta: Any = None):
+def build_dataset(cfg: TrainConfig, policy_config: Any, stats_override: dict | None = None, meta: Any = None,
+                  episodes: list[int] | None = None):
     """(MultiFrameDataset, stats) for the run; every dataset/policy disagreement raises TrainError.
-    ``meta``: the dataset's metadata from :func:`open_dataset` (opened here when None)."""
+    ``meta``: the dataset's metadata from :func:`open_dataset` (opened here when None); ``episodes``:
+    the episodes to train on (default ``dataset.episodes``; :func:`.faults.verify_for_run` drops bad ones)."""
     from ..data import DatasetFormatError, MultiFrameDataset
     from ..data.stats import compute_stats, to_jsonable
     from ..normalize import load_stats
@@ -169,7 +190,8 @@ def build_dataset(cfg: TrainConfig, policy_config: Any, stats_override: dict | N
     meta.stats = stats  # the check below and the dataset see the stats actually used
     try:
         ds = MultiFrameDataset.for_policy(meta.root, policy_config, resize_images=d.resize_images,
-                                          episodes=d.episodes, meta=meta, cache_frames=d.cache_frames)
+                                          episodes=episodes if episodes is not None else d.episodes, meta=meta,
+                                          cache_frames=d.cache_frames)
     except (ValueError, FileNotFoundError, DatasetFormatError) as e:
         raise TrainError(str(e)) from e
     return ds, stats
