@@ -316,8 +316,7 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
     def fail(e: BaseException | None) -> CheckpointWriteError:
         if is_main:
             shutil.rmtree(tmp, ignore_errors=True)  # give the space back; the previous checkpoint is untouched
-        why = f"{e.strerror or e} (errno {e.errno})" if isinstance(e, OSError) and e.errno else str(e or
-                                                                                              "another process failed")
+        why = describe_write_error(e, root)
         return CheckpointWriteError(step, str(final), f"cannot write the checkpoint of step {step} to {final}: {why}; "
                                     f"nothing of it was kept and training stopped after step {step}; the previous "
                                     f"checkpoint {previous or '(none)'} is intact; free space and continue with "
@@ -345,7 +344,7 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
             train_config.save(tmp / CONFIG_NAME)
             (tmp / TRAINER_STATE_NAME).write_text(json.dumps({**trainer_state, "saved_at": time.time()}, indent=2)
                                                   + "\n")
-    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as RuntimeError (its zip writer)
+    except Exception as e:  # OSError; torch.save and safetensors report a full disk as their own errors
         error = e
     if any_failed(error is not None):
         raise fail(error)
@@ -372,6 +371,23 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
             shutil.rmtree(old, ignore_errors=True)
     barrier()
     return final
+
+
+def describe_write_error(e: BaseException | None, where: Path) -> str:
+    """An OSError as ``strerror (errno N)``; other errors (torch.save's zip writer says "unexpected pos")
+    with the free space left, which tells a full disk."""
+    if e is None:
+        return "another process failed to write its part"
+    if isinstance(e, OSError) and e.errno:
+        return f"{e.strerror or e} (errno {e.errno})"
+    text = f"{type(e).__name__}: {e}"
+    try:
+        free = shutil.disk_usage(where if where.exists() else where.parent).free
+    except OSError:
+        return text
+    if free < 16 * 2**20:
+        return f"No space left on device ({free:,} bytes free on that file system; the writer said: {text})"
+    return f"{text} ({free / 2**30:.1f} GiB free on that file system)"
 
 
 def load_training_state(ckpt: Path) -> dict[str, Any]:

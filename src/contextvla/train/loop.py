@@ -609,12 +609,11 @@ class Trainer:
                     os.rename(tmp, final)
                     shutil.rmtree(trash, ignore_errors=True)
                     ckpt_io._fsync_dir(self.run_dir)
-                except (OSError, RuntimeError) as e:
+                except Exception as e:  # a full disk comes as OSError, or torch's / safetensors' own error
                     error = e
                     shutil.rmtree(tmp, ignore_errors=True)
         if self._any_rank(error is not None):
-            why = f"{error.strerror or error} (errno {error.errno})" if isinstance(error, OSError) and error.errno \
-                else str(error or "rank 0 failed")
+            why = ckpt_io.describe_write_error(error, self.run_dir)
             raise CheckpointWriteError(self.cfg.steps, str(final), f"cannot write {final}: {why}; the last checkpoint "
                                        f"{self.last_checkpoint or '(none)'} is intact and holds the same weights "
                                        "(continue with --resume to write final/ again)")
