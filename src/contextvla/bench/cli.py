@@ -1,4 +1,4 @@
-"""``contextvla bench latency | train | flops | data``: JSON benchmarks (a PNG bar chart next to latency/train).
+"""``contextvla bench latency | train | flops | memory | data | soak``: JSON benchmarks (a PNG next to most).
 
 Examples::
 
@@ -8,6 +8,7 @@ Examples::
     contextvla bench data --workers 2 --out outputs/bench/data.json
     contextvla bench flops --preset pi0 --frames 8 --out outputs/bench/flops-pi0.json   # counted, no weights
     contextvla bench memory --preset pi0 --measured outputs/finetune-memory/*.json --out outputs/bench/memory.json
+    contextvla bench soak --minutes 10 --out outputs/bench/soak.json      # the server under load and faults
 """
 
 from __future__ import annotations
@@ -116,6 +117,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     da.add_argument("--frames", type=int, default=8, help="frames per window (default 8)")
     da.add_argument("--frame-stride", type=int, default=1, help="control steps between frames (default 1)")
     da.add_argument("--out", default="outputs/bench/data.json", help="JSON output file")
+    so = sub.add_parser("soak", help="the policy server under hours-like load: 8 clients at 10-20 Hz, abrupt "
+                                     "disconnects, malformed messages (JSON + PNG)",
+                        description="Runs `contextvla serve` as a subprocess and streams to it; checks that no reply "
+                                    "is lost or misrouted and that fds / threads return to their baseline; reports "
+                                    "p50 / p99 latency, RSS, fds and threads over time (contextvla/bench/soak.py).")
+    so.add_argument("--minutes", type=float, default=10.0, help="duration (default 10)")
+    so.add_argument("--clients", type=int, default=8, help="concurrent robots (default 8)")
+    so.add_argument("--hz-min", type=float, default=10.0, help="slowest client rate (default 10)")
+    so.add_argument("--hz-max", type=float, default=20.0, help="fastest client rate (default 20)")
+    so.add_argument("--infer-every", type=int, default=5,
+                    help="request actions every N-th frame, push the others with infer=False (default 5)")
+    so.add_argument("--disconnect-every", type=float, default=30.0, metavar="S",
+                    help="mean seconds between a client's abrupt disconnects (default 30)")
+    so.add_argument("--malformed-every", type=float, default=10.0, metavar="S",
+                    help="mean seconds between a client's malformed messages (default 10)")
+    so.add_argument("--preset", default="tiny", help="serve a random policy of this preset (default tiny)")
+    so.add_argument("--checkpoint", default=None, help="serve this checkpoint instead")
+    so.add_argument("--workers", type=int, default=4, help="server inference threads (default 4)")
+    so.add_argument("--threads", type=int, default=1, help="server torch threads (default 1)")
+    so.add_argument("--reply-timeout", type=float, default=30.0, help="seconds before a reply counts as lost")
+    so.add_argument("--window", type=float, default=None, help="seconds per latency window (default duration/40)")
+    so.add_argument("--seed", type=int, default=0)
+    so.add_argument("--in-process", action="store_true",
+                    help="serve from a thread of this process (no start-up; resources then include the clients')")
+    so.add_argument("--out", default="outputs/bench/soak.json", help="JSON output (PNG next to it)")
     parser.set_defaults(_bench_parser=parser)
 
 
@@ -156,6 +182,8 @@ def run(args: argparse.Namespace) -> int:
             return _flops(args)
         if cmd == "memory":
             return _memory(args)
+        if cmd == "soak":
+            return _soak(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -241,3 +269,17 @@ def _data(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
+
+
+def _soak(args: argparse.Namespace) -> int:
+    from . import soak
+
+    result = soak.run_soak(minutes=args.minutes, clients=args.clients, hz_min=args.hz_min, hz_max=args.hz_max,
+                           infer_every=args.infer_every, disconnect_every_s=args.disconnect_every,
+                           malformed_every_s=args.malformed_every, preset=args.preset, checkpoint=args.checkpoint,
+                           workers=args.workers, threads=args.threads, reply_timeout_s=args.reply_timeout,
+                           window_s=args.window, seed=args.seed, in_process=args.in_process)
+    print(soak.format_summary(result))
+    out, png = soak.write_outputs(result, args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0 if result["ok"] else 1

@@ -11,7 +11,8 @@ Protocol (what ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` s
 3. Each client message is one binary msgpack-numpy frame holding an observation dict; the
    reply is one binary frame ``{"actions": float32 (H, action_dim) un-normalized,
    "server_timing": {...}, "frames_seen": int}`` (plus ``"warning": str`` when something looks
-   wrong, e.g. skipped frames). ``server_timing``: ``queue_ms`` (waiting for a worker thread),
+   wrong, e.g. skipped frames; ``"request_id"`` when the message carried one: any string or int, echoed
+   so a client can match replies to requests, also in error replies). ``server_timing``: ``queue_ms`` (waiting for a worker thread),
    ``infer_ms`` (the policy), ``total_ms`` (receipt to reply), ``prev_total_ms`` (the previous
    message's receipt-to-sent time, as openpi), and with the streaming cache ``critical_ms``,
    ``waited_ms``, ``prepare_ms``, ``cache_hit`` (see ``contextvla.inference.StreamingPolicy``).
@@ -245,6 +246,18 @@ class _Conn:
     prev_total_ms: float | None = None
 
 
+def _request_id_of(message: bytes) -> Any:
+    """The ``request_id`` of a msgpack map whose arrays did not decode (None when there is none)."""
+    try:
+        import msgpack
+
+        obj = msgpack.unpackb(message, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    rid = obj.get("request_id") if isinstance(obj, dict) else None
+    return rid if isinstance(rid, (str, int)) else None
+
+
 def _is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -388,10 +401,13 @@ class PolicyServer:
     # ------------------------------------------------------------------------------------------
     # messages
     # ------------------------------------------------------------------------------------------
-    def _error_reply(self, message: str, kind: str, timing: dict[str, float]) -> bytes | str:
+    def _error_reply(self, message: str, kind: str, timing: dict[str, float], request_id: Any = None) -> bytes | str:
         if self.error_format == "text":
-            return message
-        return packb({"error": message, "error_type": kind, "server_timing": timing})
+            return message if request_id is None else f"{message} (request_id {request_id!r})"
+        reply = {"error": message, "error_type": kind, "server_timing": timing}
+        if request_id is not None:
+            reply["request_id"] = request_id
+        return packb(reply)
 
     def _handle(self, conn: _Conn, message: bytes | str, t_recv: float) -> bytes | str:
         """Runs in the thread pool: decode, map, infer, encode."""
@@ -400,17 +416,25 @@ class PolicyServer:
         if conn.prev_total_ms is not None:
             timing["prev_total_ms"] = conn.prev_total_ms
         session = conn.session
+        request_id = None
         try:
             if isinstance(message, str):
                 raise ObservationError("expected a binary msgpack-numpy frame, got a text frame")
             try:
                 obs = unpackb(message)
             except ObservationError:
+                request_id = _request_id_of(message)  # name the request in the error when it is readable at all
                 raise
             except Exception as e:
                 raise ObservationError(f"message is not valid msgpack ({type(e).__name__}: {e})") from None
             if not isinstance(obs, dict):
                 raise ObservationError(f"expected a dict (observation), got {type(obs).__name__}")
+            request_id = obs.pop("request_id", None)  # echoed in the reply (clients match replies to requests)
+            if request_id is not None and not isinstance(request_id, (str, int, np.integer)):
+                bad_id, request_id = request_id, None
+                raise ObservationError(f"request_id: expected a string or an int, got {type(bad_id).__name__}")
+            if isinstance(request_id, np.integer):
+                request_id = int(request_id)
             rtc_raw = obs.pop("rtc", None)  # a dict of its own: not flattened into observation keys
             obs = flatten(obs)
             reset = bool(obs.get("reset", False))
@@ -419,7 +443,10 @@ class PolicyServer:
             if reset and not data_keys:  # a bare reset
                 session.reset()
                 timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-                return packb({"actions": None, "reset": True, "frames_seen": 0, "server_timing": timing})
+                reply = {"actions": None, "reset": True, "frames_seen": 0, "server_timing": timing}
+                if request_id is not None:
+                    reply["request_id"] = request_id
+                return packb(reply)
             frame_index = obs.get("frame_index")
             if frame_index is not None and not isinstance(frame_index, (int, np.integer)):
                 raise ObservationError(f"frame_index: expected an int, got {frame_index!r}")
@@ -438,11 +465,13 @@ class PolicyServer:
                 session.reset()
                 msg = f"internal error: {type(e).__name__}: {e} (this connection's episode was reset)"
                 timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-                return self._error_reply(msg, type(e).__name__, timing)
+                return self._error_reply(msg, type(e).__name__, timing, request_id)
             timing["infer_ms"] = (time.perf_counter() - t_infer) * 1e3
             if actions is not None:
                 timing.update(session.timings)
             reply: dict[str, Any] = {"actions": actions, "frames_seen": session.frames_seen}
+            if request_id is not None:
+                reply["request_id"] = request_id
             if rtc is not None:
                 reply["rtc"] = {"inference_delay": rtc.inference_delay,
                                 "left_over_steps": int(np.asarray(rtc.prev_chunk_left_over).shape[-2])}
@@ -458,7 +487,7 @@ class PolicyServer:
             return packb(reply)
         except ObservationError as e:
             timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-            return self._error_reply(f"invalid observation: {e}", "ObservationError", timing)
+            return self._error_reply(f"invalid observation: {e}", "ObservationError", timing, request_id)
 
     async def _handler(self, ws) -> None:
         peer = getattr(ws, "remote_address", None)
