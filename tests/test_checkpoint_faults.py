@@ -209,3 +209,22 @@ def test_a_real_full_tmpfs(dataset, tmp_path):
         assert result.step == 8
     finally:
         subprocess.run(["umount", "-l", str(mnt)])
+
+
+def test_a_failed_final_write_keeps_the_old_final(dataset, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    Trainer(config(dataset, run, "steps=2")).train()
+    before = (run / "final" / "model.safetensors").read_bytes()
+    real = ckpt_io.save_policy_dir
+
+    def failing(policy, directory, *a, **k):
+        real(policy, directory, *a, **k)
+        if directory.name == ".tmp-final":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(ckpt_io, "save_policy_dir", failing)
+    with pytest.raises(CheckpointWriteError, match=r"cannot write .*final: No space left on device .*step_00000002 is "
+                                                   r"intact \(--resume writes final/ again\)"):
+        Trainer(config(dataset, run, "steps=2"), resume=True).train()
+    assert (run / "final" / "model.safetensors").read_bytes() == before
+    assert ckpt_io.checkpoint_problems(run / "final") == [] and not list(run.glob(".tmp-*"))

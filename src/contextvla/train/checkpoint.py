@@ -373,6 +373,32 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
     return final
 
 
+def replace_dir(target: Path, tmp: Path, write: Callable[[Path], None], *, checksum: bool = True) -> Exception | None:
+    """Write a directory atomically: ``write(tmp)``, the manifest, fsync, then swap it for ``target``
+    (an old ``target`` is renamed away first and removed last: a complete one always exists).
+    Returns the error (the temporary directory removed, ``target`` untouched) or None."""
+    trash = target.with_name(f".tmp-old-{target.name}")
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        write(tmp)
+        if checksum:
+            write_manifest(tmp)
+        _fsync_tree(tmp)
+        if target.exists():
+            shutil.rmtree(trash, ignore_errors=True)
+            os.rename(target, trash)
+        os.rename(tmp, target)
+        shutil.rmtree(trash, ignore_errors=True)
+        _fsync_dir(target.parent)
+    except Exception as e:  # a full disk comes as OSError, or torch's / safetensors' own error
+        shutil.rmtree(tmp, ignore_errors=True)
+        if trash.exists() and not target.exists():
+            os.rename(trash, target)
+        return e
+    return None
+
+
 def describe_write_error(e: BaseException | None, where: Path) -> str:
     """An OSError as ``strerror (errno N)``; other errors (torch.save's zip writer says "unexpected pos")
     with the free space left, which tells a full disk."""

@@ -595,28 +595,16 @@ class Trainer:
         with ctx:
             model_state = self._state_dict()
             if self.is_main:
-                try:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                    ckpt_io.save_policy_dir(self.policy, tmp, model_state, self.tied, self.adapter_meta)
-                    self.cfg.save(tmp / ckpt_io.CONFIG_NAME)
-                    if self.cfg.checkpoint.checksum:
-                        ckpt_io.write_manifest(tmp)
-                    ckpt_io._fsync_tree(tmp)
-                    trash = self.run_dir / f".tmp-old-{FINAL_DIR}"
-                    if final.exists():  # swap: there is always a complete final/ (old or new)
-                        shutil.rmtree(trash, ignore_errors=True)
-                        os.rename(final, trash)
-                    os.rename(tmp, final)
-                    shutil.rmtree(trash, ignore_errors=True)
-                    ckpt_io._fsync_dir(self.run_dir)
-                except Exception as e:  # a full disk comes as OSError, or torch's / safetensors' own error
-                    error = e
-                    shutil.rmtree(tmp, ignore_errors=True)
+                def write(d: Path) -> None:
+                    ckpt_io.save_policy_dir(self.policy, d, model_state, self.tied, self.adapter_meta)
+                    self.cfg.save(d / ckpt_io.CONFIG_NAME)
+
+                error = ckpt_io.replace_dir(final, tmp, write, checksum=self.cfg.checkpoint.checksum)
         if self._any_rank(error is not None):
-            why = ckpt_io.describe_write_error(error, self.run_dir)
-            raise CheckpointWriteError(self.cfg.steps, str(final), f"cannot write {final}: {why}; the last checkpoint "
-                                       f"{self.last_checkpoint or '(none)'} is intact and holds the same weights "
-                                       "(continue with --resume to write final/ again)")
+            raise CheckpointWriteError(self.cfg.steps, str(final), f"cannot write {final}: "
+                                       f"{ckpt_io.describe_write_error(error, self.run_dir)}; the last checkpoint "
+                                       f"{self.last_checkpoint or self.resumed_from or '(none)'} is intact "
+                                       "(--resume writes final/ again)")
         acc.wait_for_everyone()
         return final
 
