@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
-from contextvla.data import LeRobotWriter, MultiFrameDataset, verify_dataset
+from contextvla.data import MultiFrameDataset, verify_dataset
 from contextvla.data.video import clear_cache
 
 DATA = "data/chunk-000/file-000.parquet"

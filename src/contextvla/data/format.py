@@ -17,6 +17,7 @@ templates). We implement the format with pyarrow + PyAV instead of depending on 
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any, Mapping
@@ -250,3 +251,37 @@ def pandas_index_metadata(index_name: str, index_type: str, columns: list[tuple[
         "pandas_version": "2.2.3",
     }
     return json.dumps(meta).encode()
+
+
+def column_type_problem(actual: pa.DataType, feature: dict[str, Any]) -> str | None:
+    """Why a parquet column type does not hold ``feature`` (None when it does)."""
+    want = NUMERIC_DTYPES[feature["dtype"]]
+    shape = list(feature.get("shape", [1]))
+    declared = f"info.json declares {feature['dtype']} {shape}"
+    if pa.types.is_fixed_size_list(actual) or pa.types.is_list(actual) or pa.types.is_large_list(actual):
+        if actual.value_type != want:
+            return f"{declared}, the column holds lists of {actual.value_type}"
+        if pa.types.is_fixed_size_list(actual) and actual.list_size != shape[0]:
+            return f"{declared}, the column holds lists of {actual.list_size}"
+        return None
+    if shape != [1]:
+        return f"{declared}, the column holds scalars of {actual}"
+    return None if actual == want else f"{declared}, the column holds {actual}"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_checksums(root: str | Path) -> dict[str, dict[str, Any]]:
+    """``{relative path: {"bytes", "sha256"}}`` of the data and video files (stored by the writer)."""
+    root = Path(root)
+    out = {}
+    for p in sorted([*(root / DATA_DIR).glob("chunk-*/file-*.parquet"),
+                     *(root / VIDEO_DIR).glob("*/chunk-*/file-*.mp4")]):
+        out[str(p.relative_to(root))] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+    return out

@@ -27,7 +27,6 @@ tools (LeRobot's) have no checksum, and there such damage is invisible to any re
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from collections import Counter, defaultdict
@@ -65,7 +64,7 @@ class Problem:
         where = [self.file] if self.file else []
         if self.episodes is not None and self.episodes:
             where.append(f"episode {self.episodes[0]}" if len(self.episodes) == 1
-                         else f"episodes {_ranges(self.episodes)}")
+                         else f"episodes {format_ranges(self.episodes)}")
         if self.frame is not None:
             where.append(f"frame {self.frame}")
         if self.key:
@@ -123,7 +122,7 @@ class Report:
         return d
 
 
-def _ranges(values: Iterable[int], limit: int = 8) -> str:
+def format_ranges(values: Iterable[int], limit: int = 8) -> str:
     """``[1, 2, 3, 7]`` -> ``"1-3, 7"`` (at most ``limit`` runs, then how many values in all)."""
     v = sorted(set(int(x) for x in values))
     out, i = [], 0
@@ -136,14 +135,6 @@ def _ranges(values: Iterable[int], limit: int = 8) -> str:
     if len(out) > limit:
         return ", ".join(out[:limit]) + f", ... ({len(v)} in all)"
     return ", ".join(out)
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 class _Check:
@@ -254,7 +245,7 @@ class _Check:
         self.episodes = [seen[e] for e in sorted(seen)]
         gaps = sorted(set(range(max(count) + 1)) - set(count))
         if gaps or min(count) < 0:
-            self.add("error", f"episode indices are not 0..{len(count) - 1}: episode(s) {_ranges(gaps)} missing from "
+            self.add("error", f"episode indices are not 0..{len(count) - 1}: episode(s) {format_ranges(gaps)} missing from "
                      "meta/episodes (LeRobot's reader indexes episodes by position; re-index them)", episodes=None)
         total = self.info.get("total_episodes")
         if total != len(self.episodes):
@@ -342,7 +333,7 @@ class _Check:
                 self.add("error", f"column missing (info.json declares {ft['dtype']} {ft.get('shape')})",
                          file=path, episodes=ids, key=key)
                 continue
-            why = _type_problem(schema.field(key).type, ft)
+            why = fmt.column_type_problem(schema.field(key).type, ft)
             if why:
                 self.add("error", f"wrong dtype: {why}", file=path, episodes=ids, key=key)
             else:
@@ -369,7 +360,7 @@ class _Check:
         known = {int(r["episode_index"]) for r in self.episodes}
         stray = sorted(set(np.unique(ep_col).tolist()) - known)
         if stray:
-            self.add("error", f"rows of episode(s) {_ranges(stray)} that meta/episodes does not list", file=path,
+            self.add("error", f"rows of episode(s) {format_ranges(stray)} that meta/episodes does not list", file=path,
                      episodes=[])
         for r in eps:
             self._episode_rows(path, r, ep_col == int(r["episode_index"]), cols, features)
@@ -476,16 +467,16 @@ class _Check:
             frames = range(start, start + n)
             errs = [f - start for f in frames if f in failed]
             if errs:
-                self.add("error", f"decode error at frame(s) {_ranges(errs)}: {failed[errs[0] + start]}",
+                self.add("error", f"decode error at frame(s) {format_ranges(errs)}: {failed[errs[0] + start]}",
                          episodes=[e], frame=errs[0], **where)
             bad = [f - start for f in frames if f in corrupt]
             if bad:
-                self.add("error", f"frame(s) {_ranges(bad)} decoded with corrupt data (FFmpeg's corrupt flag; the "
+                self.add("error", f"frame(s) {format_ranges(bad)} decoded with corrupt data (FFmpeg's corrupt flag; the "
                          "frames after them until the next keyframe may be wrong too)", episodes=[e], frame=bad[0],
                          **where)
             missing = [f - start for f in frames if f not in seen and f not in failed]
             if missing:
-                self.add("error", f"frame(s) {_ranges(missing)} could not be decoded (not in the stream)",
+                self.add("error", f"frame(s) {format_ranges(missing)} could not be decoded (not in the stream)",
                          episodes=[e], frame=missing[0], **where)
 
     def _checksum(self, path: Path, ids: list[int], key: str | None = None) -> None:
@@ -496,7 +487,7 @@ class _Check:
         if rec.get("bytes") is not None and size != rec["bytes"]:
             self.add("error", f"{size} bytes, the writer recorded {rec['bytes']}: truncated or changed since it was "
                      f"written{_REHASH}", file=path, episodes=ids, key=key)
-        elif self.deep and rec.get("sha256") and sha256_file(path) != rec["sha256"]:
+        elif self.deep and rec.get("sha256") and fmt.sha256_file(path) != rec["sha256"]:
             self.add("error", "sha256 differs from the one recorded when the file was written: its bytes changed "
                      f"(damaged video bytes can decode into wrong pixels without any decode error){_REHASH}",
                      file=path, episodes=ids, key=key)
@@ -524,32 +515,6 @@ class _Check:
                              file=path, key=key)
 
 
-def _type_problem(actual: pa.DataType, feature: dict[str, Any]) -> str | None:
-    """Why a parquet column type does not hold ``feature`` (None when it does)."""
-    want = fmt.NUMERIC_DTYPES[feature["dtype"]]
-    shape = list(feature.get("shape", [1]))
-    declared = f"info.json declares {feature['dtype']} {shape}"
-    if pa.types.is_fixed_size_list(actual) or pa.types.is_list(actual) or pa.types.is_large_list(actual):
-        if actual.value_type != want:
-            return f"{declared}, the column holds lists of {actual.value_type}"
-        if pa.types.is_fixed_size_list(actual) and actual.list_size != shape[0]:
-            return f"{declared}, the column holds lists of {actual.list_size}"
-        return None
-    if shape != [1]:
-        return f"{declared}, the column holds scalars of {actual}"
-    return None if actual == want else f"{declared}, the column holds {actual}"
-
-
 def verify_dataset(root: str | Path, *, deep: bool = False, keys: Sequence[str] | None = None) -> Report:
     """Check a local dataset; ``keys``: only these features (plus the bookkeeping columns)."""
     return _Check(Path(root), deep, keys).run()
-
-
-def file_checksums(root: str | Path) -> dict[str, dict[str, Any]]:
-    """``{relative path: {"bytes", "sha256"}}`` of the data and video files (stored by the writer)."""
-    root = Path(root)
-    out = {}
-    for p in sorted([*(root / fmt.DATA_DIR).glob("chunk-*/file-*.parquet"),
-                     *(root / fmt.VIDEO_DIR).glob("*/chunk-*/file-*.mp4")]):
-        out[str(p.relative_to(root))] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
-    return out

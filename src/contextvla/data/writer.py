@@ -343,11 +343,9 @@ class LeRobotWriter:
         info["splits"] = {"train": f"0:{len(self._episodes)}"}
         from .. import __version__
 
-        from .verify import file_checksums
-
         extra: dict[str, Any] = {"writer": f"contextvla {__version__}", "conventions": self.conventions}
         extra.update(self.extra_metadata)
-        extra["files"] = file_checksums(self.root)  # size + sha256 per data / video file (`dataset verify`)
+        extra["files"] = fmt.file_checksums(self.root)  # size + sha256 per data / video file (`dataset verify`)
         info[fmt.EXTRA_KEY] = extra
         return info
 

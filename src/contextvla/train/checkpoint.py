@@ -150,7 +150,7 @@ def set_aside(damaged: list[Path]) -> list[Path]:
 
 
 def _sha256(path: Path) -> str:
-    from ..data.verify import sha256_file
+    from ..data.format import sha256_file
 
     return sha256_file(path)
 

@@ -40,7 +40,7 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
     Checks the features the policy reads (its cameras, state, action). Raises :class:`TrainError`
     with the report when the dataset has errors, unless ``dataset.skip_bad_episodes`` can avoid them."""
     from ..data import format as fmt
-    from ..data.verify import _ranges, verify_dataset
+    from ..data.verify import format_ranges, verify_dataset
 
     d = cfg.dataset
     if not d.verify:
@@ -61,7 +61,7 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
                          "dataset.verify=false to train anyway")
     if not d.skip_bad_episodes:
         raise TrainError(head + f"fix the dataset, or set dataset.skip_bad_episodes=true to train without the "
-                         f"{len(bad)} episode(s) with errors ({_ranges(bad)}; {len(wanted) - len(bad)} of "
+                         f"{len(bad)} episode(s) with errors ({format_ranges(bad)}; {len(wanted) - len(bad)} of "
                          f"{len(wanted)} would remain)")
     keep = [e for e in wanted if e not in set(bad)]
     if not keep:
@@ -69,7 +69,7 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
     lines = [p.line() for p in report.errors if set(p.episodes or []) & set(bad)]
     shown = "".join(f"\n  {line}" for line in lines[:20]) + (f"\n  ... and {len(lines) - 20} more" if len(lines) > 20 else "")
     return keep, [f"dataset.skip_bad_episodes: training on {len(keep)} of {len(wanted)} episodes; skipped "
-                  f"{len(bad)} with errors: {_ranges(bad, limit=50)} ({report.summary()}):{shown}"]
+                  f"{len(bad)} with errors: {format_ranges(bad, limit=50)} ({report.summary()}):{shown}"]
 
 
 def unreadable_report(path: str | None) -> str:
