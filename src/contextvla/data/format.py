@@ -17,6 +17,7 @@ templates). We implement the format with pyarrow + PyAV instead of depending on 
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any, Mapping
@@ -70,6 +71,25 @@ NUMERIC_DTYPES = {
 
 class DatasetFormatError(ValueError):
     """The dataset on disk is not a LeRobot v3.0 dataset we can read (or is inconsistent)."""
+
+
+class SampleError(RuntimeError):
+    """Loading one item failed; the message names the item, its episode and frame, and its files.
+
+    Raised from a DataLoader worker it reaches the training process as the same type, with the
+    message (the attributes are kept only in the process that raised it)."""
+
+    def __init__(self, message: str, *, index: int | None = None, episode: int | None = None,
+                 frame: int | None = None, files: list[str] | None = None):
+        super().__init__(message)
+        self.index, self.episode, self.frame, self.files = index, episode, frame, list(files or [])
+
+    def __reduce__(self):  # picklable with its attributes (DataLoader workers, multiprocessing)
+        return (_rebuild_sample_error, (str(self), self.index, self.episode, self.frame, self.files))
+
+
+def _rebuild_sample_error(message, index, episode, frame, files) -> "SampleError":
+    return SampleError(message, index=index, episode=episode, frame=frame, files=files)
 
 
 def chunk_file(index: int, chunks_size: int) -> tuple[int, int]:
@@ -229,3 +249,37 @@ def pandas_index_metadata(index_name: str, index_type: str, columns: list[tuple[
         "pandas_version": "2.2.3",
     }
     return json.dumps(meta).encode()
+
+
+def column_type_problem(actual: pa.DataType, feature: dict[str, Any]) -> str | None:
+    """Why a parquet column type does not hold ``feature`` (None when it does)."""
+    want = NUMERIC_DTYPES[feature["dtype"]]
+    shape = list(feature.get("shape", [1]))
+    declared = f"info.json declares {feature['dtype']} {shape}"
+    if pa.types.is_fixed_size_list(actual) or pa.types.is_list(actual) or pa.types.is_large_list(actual):
+        if actual.value_type != want:
+            return f"{declared}, the column holds lists of {actual.value_type}"
+        if pa.types.is_fixed_size_list(actual) and actual.list_size != shape[0]:
+            return f"{declared}, the column holds lists of {actual.list_size}"
+        return None
+    if shape != [1]:
+        return f"{declared}, the column holds scalars of {actual}"
+    return None if actual == want else f"{declared}, the column holds {actual}"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_checksums(root: str | Path) -> dict[str, dict[str, Any]]:
+    """``{relative path: {"bytes", "sha256"}}`` of the data and video files (stored by the writer)."""
+    root = Path(root)
+    out = {}
+    for p in sorted([*(root / DATA_DIR).glob("chunk-*/file-*.parquet"),
+                     *(root / VIDEO_DIR).glob("*/chunk-*/file-*.mp4")]):
+        out[str(p.relative_to(root))] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+    return out

@@ -345,6 +345,7 @@ class LeRobotWriter:
 
         extra: dict[str, Any] = {"writer": f"contextvla {__version__}", "conventions": self.conventions}
         extra.update(self.extra_metadata)
+        extra["files"] = fmt.file_checksums(self.root)  # size + sha256 per data / video file (`dataset verify`)
         info[fmt.EXTRA_KEY] = extra
         return info
 
