@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: demo test test-fast install clean
+.PHONY: demo test test-fast install clean mikasa
 
 $(STAMP): pyproject.toml Makefile
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3 ...)"; exit 1; }
@@ -28,6 +28,11 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" tests
+
+# MIKASA-Robo-VLA's own environment (.side/mikasa, ~2.5-5 min, 2.3 GB) and, with apt, the lavapipe
+# Vulkan driver from bookworm-backports that SAPIEN needs on a CPU: docs/mikasa.md
+mikasa:
+	bash scripts/mikasa_setup.sh
 
 demo: $(STAMP)
 	$(PY) -m contextvla demo --out outputs/demo
