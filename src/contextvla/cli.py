@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("contextvla.inspect.cli", "what a contextvla checkpoint's context token carries (attention, "
                                           "phase probe, success without it)"),
     "bench": ("contextvla.bench.cli", "latency, training and data-loader benchmarks (JSON output)"),
+    "mikasa": ("contextvla.mikasa.cli", "MIKASA-Robo-VLA in its side environment: probe env ids, oracle demos, "
+                                        "evaluation through the server"),
     "serve": ("contextvla.serve.cli", "serve a policy over websockets (openpi protocol)"),
     "export": ("contextvla.export", "write a plain policy directory from a checkpoint (--merge: fold LoRA in)"),
     "fit-fast": ("contextvla.tokenizers.cli", "fit a FAST action tokenizer on a dataset's action chunks"),
