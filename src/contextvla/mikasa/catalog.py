@@ -126,8 +126,17 @@ def has_oracle(env_id: str) -> bool:
 
 ORACLE_IDS: tuple[str, ...] = tuple(i for i in BENCHMARK_IDS if has_oracle(i))
 
-# env id -> why it cannot run offline (filled from `contextvla mikasa probe --all`, docs/mikasa.md)
-NOT_OFFLINE: dict[str, str] = {}
+# Why some ids cannot run on a machine without internet (measured with `contextvla mikasa probe --all`,
+# docs/mikasa.md), and the text their error carries (tests/test_mikasa_side.py checks it still does).
+LAMP = ("the lamp mesh vla/utils/objects/low_poly_light_bulb.glb that its scene loads is missing from the "
+        "PyPI wheel (creation fails: 'cannot make canonical path')", "low_poly_light_bulb.glb")
+YCB = ("it loads ManiSkill's YCB objects (asset_download_ids=['ycb']), which are downloaded on first use",
+       "ycb")
+_LAMP_STEMS = ("BatteriesChecker", "BlinkCountButtonPress", "GatherAndRecall")
+_NOT_OFFLINE = {i: (YCB if i.startswith("ShellGame") else LAMP) for i in BENCHMARK_IDS
+                if i.startswith(_LAMP_STEMS) or i.startswith("ShellGame")}
+NOT_OFFLINE: dict[str, str] = {i: why for i, (why, _) in _NOT_OFFLINE.items()}
+NOT_OFFLINE_SIGNATURES: dict[str, str] = {i: sig for i, (_, sig) in _NOT_OFFLINE.items()}
 
 
 def offline_ids(ids=BENCHMARK_IDS) -> tuple[str, ...]:

@@ -21,6 +21,8 @@ step by step, with its own pieces:
    success, as the collector's ``_rollout_pd_ee_episode``. The physical state of every step is
    compared with step 3's (``state_max_diff``): rendering does not change the trajectory if it is 0.
 
+The converted actions are kept (``DIR/<env_id>/actions/seed_<seed>.npy``): steps 1-2 are the
+expensive ones, and a later run (another image size, a crash in step 4) starts from step 3.
 Each seed ends with one ``episode`` record (``success``, ``length``, ``path``, ``stage`` where it
 failed, ``error``, seconds per stage); a successful one writes ``DIR/<env_id>/seed_<seed>.npz``
 with ``front`` / ``wrist`` uint8 (T, H, W, 3), ``state`` (T, 7), ``action`` (T, 7), ``reward``,
@@ -123,8 +125,12 @@ def replay(env, seed: int, actions: np.ndarray, *, frames: bool) -> dict:
     return out
 
 
-def make_demo(env_id: str, seed: int, out_dir: Path, envs: dict, timeouts: dict) -> dict:
-    rec: dict = {"env_id": env_id, "seed": seed, "success": False, "stage": "plan", "seconds": {}}
+def planned_actions(env_id: str, seed: int, out_dir: Path, timeouts: dict, rec: dict) -> np.ndarray:
+    """Steps 1-2, or their result kept from an earlier run (``DIR/<env_id>/actions/seed_<seed>.npy``)."""
+    cache = out_dir / env_id / "actions" / f"seed_{seed}.npy"
+    if cache.is_file():
+        rec["seconds"]["cached_actions"] = str(cache)
+        return np.load(cache)
     work = Path(tempfile.mkdtemp(prefix=f"mikasa_{env_id}_{seed}_"))
     try:
         t = time.perf_counter()
@@ -134,6 +140,17 @@ def make_demo(env_id: str, seed: int, out_dir: Path, envs: dict, timeouts: dict)
         t = time.perf_counter()
         actions = convert(raw, timeouts["convert"])
         rec["seconds"]["convert"] = round(time.perf_counter() - t, 1)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.save(cache, actions)
+    return actions
+
+
+def make_demo(env_id: str, seed: int, out_dir: Path, envs: dict, timeouts: dict) -> dict:
+    rec: dict = {"env_id": env_id, "seed": seed, "success": False, "stage": "plan", "seconds": {}}
+    try:
+        actions = planned_actions(env_id, seed, out_dir, timeouts, rec)
         rec["stage"] = "check"
         t = time.perf_counter()
         dry = replay(envs["state"], seed, actions, frames=False)
@@ -160,8 +177,6 @@ def make_demo(env_id: str, seed: int, out_dir: Path, envs: dict, timeouts: dict)
         rec.update(success=True, stage="done", length=n, path=str(path), task=wet["task"])
     except Exception as e:  # noqa: BLE001 - this seed's failure is its record
         rec["error"] = records.short_error(e)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     return rec
 
 

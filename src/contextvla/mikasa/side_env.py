@@ -91,8 +91,10 @@ class BenchmarkEnv:
                 "control_hz": self.control_hz, "sensors": list(self.sensor_order), "task": self.task,
                 "conventions": catalog.conventions(self.control_hz)}
 
-    def observation(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def observation(self, obs: Any) -> dict[str, Any]:
         out: dict[str, Any] = {"task": self.task}
+        if not isinstance(obs, dict):  # obs_mode="state": a flat tensor, nothing the policy reads
+            return out
         if "rgb" in obs:
             rgb = _numpy(obs["rgb"])[0]  # (H, W, 3 * cameras), uint8
             for name, sensor in catalog.CAMERAS.items():
