@@ -132,7 +132,7 @@ LAMP = ("the lamp mesh vla/utils/objects/low_poly_light_bulb.glb that its scene 
         "PyPI wheel (creation fails: 'cannot make canonical path')", "low_poly_light_bulb.glb")
 YCB = ("it loads ManiSkill's YCB objects (asset_download_ids=['ycb']), which are downloaded on first use",
        "ycb")
-_LAMP_STEMS = ("BatteriesChecker", "BlinkCountButtonPress", "GatherAndRecall")
+_LAMP_STEMS = ("BatteriesChecker", "BlinkCountButtonPress", "GatherAndRecall", "TimedTransfer", "TraceShape")
 _NOT_OFFLINE = {i: (YCB if i.startswith("ShellGame") else LAMP) for i in BENCHMARK_IDS
                 if i.startswith(_LAMP_STEMS) or i.startswith("ShellGame")}
 NOT_OFFLINE: dict[str, str] = {i: why for i, (why, _) in _NOT_OFFLINE.items()}

@@ -57,6 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ev.add_argument("--camera-map", default=None, metavar="PCAM=ECAM,...")
     ev.add_argument("--idle-timeout", type=float, default=300.0,
                     help="kill the benchmark side after this many seconds without progress (default 300)")
+    ev.add_argument("--max-steps", type=int, default=None,
+                    help="end episodes before the benchmark's length (smoke tests only: not comparable numbers)")
     ev.add_argument("--device", default=None)
     ev.add_argument("--no-check", action="store_true")
 
@@ -179,7 +181,8 @@ def _eval(args) -> int:
     camera_map = dict(p.split("=", 1) for p in args.camera_map.split(",")) if args.camera_map else {}
     kw = dict(episodes=args.episodes, seed=catalog.START_SEED if args.seed is None else args.seed,
               videos=args.videos, video_size=args.video_size, image_size=args.image_size, camera_map=camera_map,
-              idle_timeout=args.idle_timeout, device=args.device, check=not args.no_check)
+              idle_timeout=args.idle_timeout, device=args.device, check=not args.no_check,
+              max_steps=args.max_steps)
     try:
         if args.server:
             res = {e: [evaluate_env(None, e, server=args.server, out_dir=args.out / e / "server",

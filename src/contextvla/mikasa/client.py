@@ -90,7 +90,7 @@ def run_episode(env, seed: int, episode: int, args, md_cache: dict) -> dict:
         cams, n_steps = md_cache["cams"], max(1, int(md.get("n_action_steps") or 1))
         obs, info = env.reset(seed)
         queue: deque = deque()
-        for t in range(env.max_episode_steps):
+        for t in range(min(env.max_episode_steps, args.max_steps or env.max_episode_steps)):
             if video:
                 frames["front"].append(obs["observation.images.front"])
                 frames["wrist"].append(obs["observation.images.wrist"])
@@ -165,6 +165,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--api-key-env", default="CONTEXTVLA_API_KEY")
     p.add_argument("--video-dir", type=Path, default=None)
     p.add_argument("--videos", type=int, default=0, help="save the frames of episodes with index < N")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="stop episodes earlier than the benchmark does (smoke tests; not for reported numbers)")
     return p
 
 

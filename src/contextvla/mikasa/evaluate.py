@@ -101,9 +101,10 @@ def evaluate_env(policy: str | Path | None, env_id: str, *, episodes: int = cata
                  name: str | None = None, videos: int = 2, video_size: int = 256, image_size: int | None = None,
                  camera_map: dict[str, str] | None = None, idle_timeout: float = DEFAULT_IDLE_TIMEOUT,
                  device: str | None = None, check: bool = True, log: Path | None = None,
-                 client_module: str = "client") -> Any:
+                 client_module: str = "client", max_steps: int | None = None) -> Any:
     """Evaluate one checkpoint (or a running server) on ``episodes`` seeded episodes of ``env_id``.
-    ``client_module``: the side module that runs the episodes (``client.py``; tests substitute a fake env)."""
+    ``client_module``: the side module that runs the episodes (``client.py``; tests substitute a fake env).
+    ``max_steps``: end episodes before the benchmark's ``max_episode_steps`` (smoke tests only; recorded)."""
     from ..eval.results import EvalResult
 
     catalog.check_env_id(env_id)
@@ -134,6 +135,8 @@ def evaluate_env(policy: str | Path | None, env_id: str, *, episodes: int = cata
         def argv(left: Sequence[int]) -> list[str]:
             args = [env_id, "--server", url, "--seeds", *map(str, left), "--first-episode", str(index[left[0]]),
                     "--image-size", str(image_size), "--video-dir", str(frames_dir), "--videos", str(videos)]
+            if max_steps:
+                args += ["--max-steps", str(max_steps)]
             if camera_map:
                 args += ["--camera-map", ",".join(f"{a}={b}" for a, b in camera_map.items())]
             return args
@@ -166,6 +169,7 @@ def evaluate_env(policy: str | Path | None, env_id: str, *, episodes: int = cata
                 "family": catalog.family(env_id), "control_mode": catalog.CONTROL_MODE, "image_size": image_size,
                 "max_episode_steps": env_rec.get("max_episode_steps"), "task": env_rec.get("task"),
                 "conventions": catalog.conventions(), "success": "the benchmark's success_once",
+                "max_steps_override": max_steps,
                 "episode_errors": errors}
     result = EvalResult(task=env_id, policy=name or (Path(policy).name if policy else server), seed=seed,
                         episodes=results, latencies_ms=latencies, replan_latencies_ms=latencies, wall_s=wall,

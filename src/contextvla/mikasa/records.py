@@ -40,11 +40,13 @@ def _plain(obj: Any) -> Any:
 
 
 def parse(line: str) -> dict[str, Any] | None:
-    """The record on ``line``, or None when the line is not one of ours."""
-    if not line.startswith(PREFIX):
+    """The record on ``line``, or None when the line is not one of ours. A record may follow text a library
+    printed without a newline (ManiSkill's ``(y|n): `` download prompt does)."""
+    at = line.find(PREFIX)
+    if at < 0:
         return None
     try:
-        rec = json.loads(line[len(PREFIX):])
+        rec = json.loads(line[at + len(PREFIX):])
     except json.JSONDecodeError:
         return None
     return rec if isinstance(rec, dict) and "kind" in rec else None

@@ -17,7 +17,8 @@ joints; those are dropped. Kept:
   ``hand_camera`` (on the gripper): uint8 (H, W, 3) as SAPIEN renders them, row 0 = top (upright);
 - ``observation.state`` float32 (7,) = the benchmark's VLA proprio: TCP xyz (m, robot base frame),
   TCP roll / pitch / yaw (rad), gripper opening (sum of the two finger joints, m; 0.08 = open);
-- ``task`` = the env's language instruction (``info["language_instruction"]``).
+- ``task`` = the env's language instruction (``info["language_instruction"]``: a string, or one per
+  sub-env where it changes per episode, as Rotate's angle; else the class's ``LANGUAGE_INSTRUCTION``).
 
 Actions: float (7,) for ``pd_ee_delta_pose``, each in [-1, 1]: TCP translation (3, x 0.1 m) and
 rotation (3, axis-angle x 0.1 rad) deltas, gripper (1) with **+1 = open, -1 = close** (ManiSkill's
@@ -58,6 +59,7 @@ class BenchmarkEnv:
         import mikasa_robo_suite.vla.memory_envs  # noqa: F401  (registers the *-VLA-v0 ids)
         from mikasa_robo_suite.vla.utils.apply_wrappers import apply_mikasa_vla_wrappers
 
+        missing_assets(env_id)
         kwargs: dict[str, Any] = dict(num_envs=1, obs_mode=obs_mode, control_mode=catalog.CONTROL_MODE,
                                       render_mode="all", reward_mode=catalog.REWARD_MODE,
                                       sim_backend=sim_backend, render_backend=render_backend)
@@ -108,6 +110,8 @@ class BenchmarkEnv:
         step_success = bool(_scalar(info.get("success", False)))
         self.success = self.success or step_success
         lang = info.get("language_instruction")
+        if isinstance(lang, (list, tuple)) and lang:  # per sub-env, e.g. Rotate's "... by {angle} degrees"
+            lang = lang[0]
         if isinstance(lang, str) and lang:
             self.task = lang
         return {"success": self.success, "success_step": step_success, "elapsed_steps": self.t}
@@ -141,6 +145,25 @@ class BenchmarkEnv:
         env, self.env = getattr(self, "env", None), None
         if env is not None:
             env.close()
+
+
+def missing_assets(env_id: str) -> None:
+    """Raise, naming them, when the env needs ManiSkill assets that are not on disk (ManiSkill would ask
+    on stdin whether to download them, and the download needs the internet)."""
+    from mani_skill.utils import assets
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    spec = REGISTERED_ENVS.get(env_id)
+    missing = []
+    for asset_id in getattr(spec, "asset_download_ids", None) or []:
+        ids = assets.expand_data_group_into_individual_data_source_ids(asset_id) \
+            if asset_id in assets.DATA_GROUPS else [asset_id]
+        if any(not assets.is_data_source_downloaded(i) for i in ids):
+            missing.append(asset_id)
+    if missing:
+        raise RuntimeError(f"{env_id} needs ManiSkill assets {missing} that are not downloaded (ManiSkill downloads "
+                           f"them on first use: `python -m mani_skill.utils.download_asset {' '.join(missing)}`, "
+                           "which needs the internet)")
 
 
 def _numpy(x: Any) -> np.ndarray:
