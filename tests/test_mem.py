@@ -219,7 +219,8 @@ def test_save_load_round_trip_is_exact(tiny_config, tmp_path):
 
 
 def test_fsdp_units_refuse_whole_siglip_layers_in_mem(tiny_config):
-    from contextvla.train.setup import TrainError, fsdp_units_present
+    from contextvla.train import TrainError
+    from contextvla.train.setup import fsdp_units_present
 
     names = ["SiglipEncoderLayer", "Linear"]
     assert fsdp_units_present(ContextVLAPolicy(tiny_config), names) == names

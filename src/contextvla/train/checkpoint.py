@@ -20,7 +20,7 @@ file system), the manifest last, every file and the directory fsync'ed, then the
 renamed to ``step_NNNNNNNN`` and the parent fsync'ed. A directory named ``step_*`` is therefore
 always complete; a crash leaves at most a ``.tmp-*`` directory, removed by the next run. A write
 that fails (a full disk: ``ENOSPC``) removes its ``.tmp-*`` directory and raises
-:class:`~.setup.CheckpointWriteError` naming the step and the path; the previous checkpoint is
+:class:`~.errors.CheckpointWriteError` naming the step and the path; the previous checkpoint is
 untouched (old checkpoints are pruned only after a new one is complete).
 
 Resuming (:func:`select_resume`) checks the manifest (sizes and sha256; checkpoints written before
@@ -303,8 +303,8 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
 
     ``any_failed(flag)``: True when ``flag`` is True on any rank (a collective; default: this
     process's flag). A write error on any rank removes the temporary directory and raises
-    :class:`~.setup.CheckpointWriteError` on every rank; nothing else is touched."""
-    from .setup import CheckpointWriteError
+    :class:`~.errors.CheckpointWriteError` on every rank; nothing else is touched."""
+    from .errors import CheckpointWriteError
 
     any_failed = any_failed or (lambda flag: flag)
     root = Path(run_dir) / CHECKPOINTS_DIR

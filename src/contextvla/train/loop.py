@@ -46,11 +46,8 @@ from .config import ConfigError, TrainConfig
 from .data import BatchStream, ShardedBatchSampler, mix_seed
 from .ema import EMA
 from .logging import TrainLogger
+from .errors import CheckpointWriteError, DataLoadError, NonFiniteLossError, TrainError
 from .setup import (
-    CheckpointWriteError,
-    DataLoadError,
-    NonFiniteLossError,
-    TrainError,
     apply_freeze,
     adopt_dataset_conventions,
     load_pretrained_spec,
