@@ -184,3 +184,16 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
     monkeypatch.setattr(experiments, "launch", lambda *a: pytest.fail("trained again"))
     assert main(argv) == 0
     assert "8 run(s), 8 already done" in capsys.readouterr().out
+
+
+def test_runs_on_parts_of_the_grid_add_up_in_its_protocol_record(tmp_path):
+    """Two drivers on different regimes (e.g. one per core) leave one record covering both; other shared
+    settings in the same --out are refused."""
+    part = lambda regimes, seeds="0", episodes=10: ranking.protocol_record(ranking.settings_from_args(  # noqa: E731
+        _args(out=tmp_path, eval_episodes=episodes, regimes=[regimes], seeds=[seeds])))
+    first = ranking.merged_record({}, part("scratch-deep,scratch-demo"))
+    both = ranking.merged_record(first, part("finetune-deep", seeds="1"))
+    assert list(both["regimes"]) == ["finetune-deep", "scratch-deep", "scratch-demo"]  # the grid's order
+    assert both["seeds"] == [0, 1] and both["tasks"] == list(ranking.TASKS)
+    with pytest.raises(ranking.RankingError, match=r"other settings \(eval_seeds: .*eval_episodes: 10 there, 20 now"):
+        ranking.merged_record(both, part("finetune-deep", episodes=20))

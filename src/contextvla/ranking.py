@@ -378,11 +378,9 @@ def run(args: argparse.Namespace) -> int:
             print(" ".join(["python", *train_command(run_, run_.preset, run_.steps, (), s.extra)[1:]]))
         return 0
     s.out.mkdir(parents=True, exist_ok=True)
-    record = protocol_record(s)
-    record["checkouts"] = sorted(set(read_json(s.out / "protocol.json").get("checkouts", [])) | {record["checkout"]}
-                                 - {None})
-    (s.out / "protocol.json").write_text(json.dumps(record, indent=2) + "\n")
     try:
+        record = merged_record(read_json(s.out / "protocol.json"), protocol_record(s))
+        (s.out / "protocol.json").write_text(json.dumps(record, indent=2) + "\n")
         for task in s.tasks:
             ensure_task_data(s, task)
         if any(REGIMES[r].from_base for r in s.regimes):
@@ -413,6 +411,28 @@ def protocol_record(s: Settings) -> dict[str, Any]:
             "eval_seeds": [s.eval_seeds[0], s.eval_seeds[-1]], "eval_episodes": s.eval_episodes,
             "base": asdict(BASE), "demos_per_task": DEMOS, "frames": FRAMES, "n": N, "extra_overrides": s.extra,
             "checkout": _checkout()}
+
+
+SHARED_KEYS = ("eval_seeds", "eval_episodes", "base", "demos_per_task", "frames", "n", "extra_overrides")
+
+
+def merged_record(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """The grid's protocol.json after a run on part of it (``--regimes`` / ``--tasks`` / ``--seeds``):
+    the union of regimes, tasks, seeds and checkouts, so the report covers every part run so far;
+    settings that every cell shares must agree (one grid per ``--out``)."""
+    new = json.loads(json.dumps(new))  # compared as protocol.json holds it (lists, not tuples)
+    if not old:
+        return {**new, "checkouts": [c for c in [new["checkout"]] if c]}
+    differ = [k for k in SHARED_KEYS if k in old and old[k] != new[k]]
+    if differ:
+        raise RankingError("the grid in this --out was run with other settings (" + "; ".join(
+            f"{k}: {old[k]} there, {new[k]} now" for k in differ) + "): use another --out or --fresh")
+    regimes = {**old.get("regimes", {}), **new["regimes"]}
+    tasks = set(old.get("tasks", [])) | set(new["tasks"])
+    return {**new, "regimes": {r: regimes[r] for r in [*REGIMES, *sorted(set(regimes) - set(REGIMES))] if r in regimes},
+            "tasks": [t for t in TASKS if t in tasks] + sorted(tasks - set(TASKS)),
+            "seeds": sorted(set(old.get("seeds", [])) | set(new["seeds"])),
+            "checkouts": sorted(set(old.get("checkouts", [])) | {new["checkout"]} - {None})}
 
 
 def _checkout() -> str | None:
