@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
-from contextvla.data import MultiFrameDataset, verify_dataset
+from contextvla.data import MultiFrameDataset, SampleError, verify_dataset
 from contextvla.data.video import clear_cache
 
 DATA = "data/chunk-000/file-000.parquet"
@@ -111,7 +111,7 @@ def test_corrupt_frame_bytes_found_by_the_deep_check(ds):
     bad = frame_errors[0]
     dataset = MultiFrameDataset(ds, num_frames=1)
     start = dataset.base.episode_bounds(1)[0]
-    with pytest.raises(Exception, match=r"episode 1, frame \d+.*file-000.mp4"):
+    with pytest.raises(SampleError, match=r"episode 1, frame \d+.*file-000.mp4"):
         for i in range(start, start + 160):
             dataset[i]
     assert bad.frame is not None

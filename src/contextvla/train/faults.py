@@ -49,7 +49,8 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
     keys = [*cams, fmt.STATE_KEY, fmt.ACTION_KEY]
     report = verify_dataset(_local_root(meta, cfg, cams), keys=keys)
     if report.ok:
-        return None, []
+        notes = [f"dataset check: {report.summary()}"] if report.warnings else []
+        return None, notes + [f"  {p.line()}" for p in report.warnings[:10]]
     everything = [int(e) for e in meta.episodes["episode_index"]]
     wanted = [int(e) for e in d.episodes] if d.episodes is not None else everything
     bad = [e for e in wanted if e in set(report.bad_episodes())]
