@@ -2,7 +2,8 @@
 the paper's regime (a pretrained single-frame base fine-tuned per task, pi0's depth ratio) and
 beside it from scratch, with paired statistics whose unit of replication is the training seed.
 
-Regimes (:data:`REGIMES`, fixed before any run; nothing is tuned per method):
+Regimes (:data:`REGIMES`, fixed before any run; nothing is tuned per method, and every run uses the
+same recipe: ``cpu-demo``'s 1500 steps, batch 32, AdamW 1e-3 with warmup and cosine decay):
 
 - ``finetune-deep``: the ``deep`` policy (12 blocks, n = 2; pi0 has 18 and n = 2) fine-tuned with
   ``init_from`` from the **base**, a single-frame policy pretrained on a mixture of every built-in
@@ -26,7 +27,8 @@ Order and resume: the base first, then seed-major (every cell's seed 0 before an
 fine-tuned regime first within a seed, so an interrupted grid holds whole seeds. A run is done
 when its evaluation (and, for contextvla, its inspection) is on disk with these settings; its
 checkpoint may be gone (the small records are what the repository keeps), so a later session with
-the same frozen checkout resumes from the records alone. ``--jobs`` training processes run side by
+the same frozen checkout resumes from the records alone; a run cut mid-training continues from its
+last checkpoint (every 250 steps). ``--jobs`` training processes run side by
 side (1 thread each); a finished run is evaluated at once on the core it frees.
 """
 
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -44,8 +47,11 @@ from typing import Any
 
 from .experiments import TrainRun, TrainRunError, evaluated, read_json, train_command
 
-TASKS = ("pnp-twice", "clench", "cover-stack")  # the memory tasks of the grid (pick-place: Markovian control)
-BASE_TASKS = ("pnp-twice", "clench", "cover-stack", "pick-place")  # the base's pretraining mixture
+# The memory tasks of the grid: the phase of the task (pnp-twice), a count (clench), a cue seen before
+# (cue-place). cover-stack is left out: no policy learnt to cover the cube (docs/results.md), so it
+# ranks nothing; pick-place is the Markovian control. The base is pretrained on all five.
+TASKS = ("pnp-twice", "clench", "cue-place")
+BASE_TASKS = ("pnp-twice", "clench", "cover-stack", "pick-place", "cue-place")
 EVAL_SEED = 10_000
 FRAMES, N = 8, 2
 DEMOS = 120  # demonstrations per fine-tuning task (generation seed 0), as in `reproduce`
@@ -76,14 +82,15 @@ class Base:
     generation_seed: int = 7  # not 0: the base's episodes are not the fine-tuning demonstrations
 
 
-FINETUNE_STEPS = 1000
-FINETUNE_OVERRIDES = ("optimizer.lr=3e-4", "scheduler.warmup_steps=100")
+# One recipe for every run (cpu-demo's: 1500 steps, batch 32, AdamW 1e-3, warmup 200, cosine to 5%): the
+# fine-tuned and the scratch runs of the deep policy differ in their initialization only.
+STEPS = 1500
 REGIMES: dict[str, Regime] = {
-    "finetune-deep": Regime("finetune-deep", "cpu-deep", FINETUNE_STEPS, True, ("single", "full", "contextvla", "drop"),
-                            FINETUNE_OVERRIDES, "deep policy (12 blocks, n=2) fine-tuned from the base"),
-    "scratch-deep": Regime("scratch-deep", "cpu-deep", 1500, False, ("contextvla", "drop"), (),
+    "finetune-deep": Regime("finetune-deep", "cpu-deep", STEPS, True, ("single", "full", "contextvla", "drop"), (),
+                            "deep policy (12 blocks, n=2) fine-tuned from the base"),
+    "scratch-deep": Regime("scratch-deep", "cpu-deep", STEPS, False, ("contextvla", "drop"), (),
                            "deep policy (12 blocks, n=2) from random init"),
-    "scratch-demo": Regime("scratch-demo", "cpu-demo", 1500, False, ("contextvla", "drop"), (),
+    "scratch-demo": Regime("scratch-demo", "cpu-demo", STEPS, False, ("contextvla", "drop"), (),
                            "demo policy (4 blocks, n=2) from random init"),
 }
 BASE = Base()
@@ -203,7 +210,7 @@ def base_checkpoint(s: Settings) -> Path:
 def train_run(s: Settings, c: Cell) -> TrainRun:
     r = REGIMES[c.regime]
     overrides = [*r.overrides, *method_overrides(c.method), f"seed={c.seed}", "batch_size=32", "overwrite=true",
-                 "checkpoint.every=1000000"]  # only final/: the grid keeps no intermediate checkpoints
+                 "checkpoint.every=250", "checkpoint.keep_last=1"]  # a cut run continues from its last 250 steps
     if r.from_base:
         overrides.append(f"init_from={base_checkpoint(s)}")
     return TrainRun(c.key, s.out / "data" / c.task, run_dir(s, c), overrides, preset=r.preset, steps=r.steps)
@@ -259,7 +266,7 @@ def ensure_base(s: Settings) -> Path:
                                                      "batch_size=32", "overwrite=true"],
                        preset=b.preset, steps=b.steps)
         print(f"[base] training the single-frame base ({b.steps} steps, {b.preset})")
-        train_runs([run], preset=b.preset, steps=b.steps, extra=s.extra, jobs=1, threads_per_job=2,
+        train_runs([run], preset=b.preset, steps=b.steps, extra=s.extra, jobs=1, threads_per_job=1,
                    check_settings=True)
     for task in s.tasks:  # what the base does by itself, on the canonical tasks
         out = root / "eval" / task
@@ -269,6 +276,8 @@ def ensure_base(s: Settings) -> Path:
 
 
 def _evaluate(ckpt: Path, task: str, out: Path, s: Settings, name: str, policy_kwargs: dict | None = None) -> None:
+    import torch
+
     from .eval import compare
 
     staging = out.parent / f".{out.name}.new"
@@ -276,8 +285,13 @@ def _evaluate(ckpt: Path, task: str, out: Path, s: Settings, name: str, policy_k
         shutil.rmtree(staging)
     print(f"  eval {name} on {task}: {s.eval_episodes} episodes, seeds {s.eval_seeds[0]}..{s.eval_seeds[-1]}")
     kw = {"policy_kwargs": policy_kwargs} if policy_kwargs else {}
-    compare([str(ckpt)], task, episodes=s.eval_episodes, seed=s.eval_seeds[0], out_dir=staging, names=[name],
-            videos=0, workers=s.workers, progress=True, max_steps=EVAL_MAX_STEPS, **kw)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread, as every training job: two on busy cores spin in OpenMP (9x slower)
+    try:
+        compare([str(ckpt)], task, episodes=s.eval_episodes, seed=s.eval_seeds[0], out_dir=staging, names=[name],
+                videos=0, workers=s.workers, progress=True, max_steps=EVAL_MAX_STEPS, **kw)
+    finally:
+        torch.set_num_threads(threads)
     if out.exists():
         shutil.rmtree(out)
     (staging / name).rename(out)
@@ -302,7 +316,8 @@ def inspect_run(s: Settings, c: Cell) -> None:
 
 def run_inspect(cmd: list[str]) -> subprocess.CompletedProcess:
     """Run ``contextvla inspect`` in a process of its own (a separate function so tests can replace it)."""
-    return subprocess.run(cmd, capture_output=True, text=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.run(cmd, capture_output=True, text=True, env=env)
 
 
 def finish(s: Settings, c: Cell) -> None:

@@ -23,14 +23,9 @@ through blocks < n and >= n, expert denoising) says where each row's time goes.
 
 from __future__ import annotations
 
-import copy
 import json
-import math
-import os
-import platform
 import time
 import warnings
-from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -39,6 +34,9 @@ import torch
 from .. import context
 from ..config import ContextVLAConfig
 from ..history import FrameHistory
+from ..modes import CURRENT, JOINT, MEMORY, SPLIT
+from .common import (DTYPES, bar_chart, bench_config, build_policy, machine_info, shared_view,  # noqa: F401
+                     summarize, sync, synthetic_fast_tokenizer)
 
 ROWS = ("single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache")
 OPTIONAL_ROWS = ("full+cache", "full_causal", "full_causal+cache", "drop")
@@ -55,123 +53,6 @@ ROW_MODES = {  # what each row computes (context.BLOCK_RULES), written into ever
 PAPER_TABLE5_MS = {"full": 227.2, "contextvla": 129.9, "contextvla+cache": 96.3,
                    "_note": "ContextVLA paper, Table 5: pi0, 8 frames, one A100"}
 TASK = "pick up the red cube and place it in the bowl"  # 47 tokens with the bytes tokenizer (pi0 pads to 48)
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-
-
-# ----------------------------------------------------------------------------------------------
-# shared with train_step.py
-# ----------------------------------------------------------------------------------------------
-def bench_config(preset: str, *, mode: str = "contextvla", frames: int = 8, views: int = 2, head: str = "flow",
-                 compress_layer: int | None = None, **overrides: Any) -> ContextVLAConfig:
-    """The preset with the benchmark's frames/views/head, identity normalization and the bytes
-    tokenizer (random weights: the text only has to have the right length)."""
-    base = ContextVLAConfig.from_preset(preset)
-    cams = list(base.cameras)[:views] + [f"view{i}" for i in range(len(base.cameras), views)]
-    kw: dict[str, Any] = dict(mode=mode, num_frames=frames, cameras=cams, action_head=head, tokenizer="bytes",
-                              normalization={"observation.state": "identity", "action": "identity"})
-    if compress_layer is not None:
-        kw["compress_layer"] = compress_layer
-    if head == "fast" and "fast_tokenizer" not in overrides:
-        kw["fast_tokenizer"] = synthetic_fast_tokenizer(base.action_horizon, base.action_dim)
-        kw["max_text_len"] = max(base.max_text_len, 160)  # "Task: ..., State: <ints>;" is longer
-    kw.update(overrides)
-    return ContextVLAConfig.from_preset(preset, **kw)
-
-
-def synthetic_fast_tokenizer(horizon: int, dim: int, vocab_size: int = 256, seed: int = 0) -> str:
-    """A FAST tokenizer fitted on smooth synthetic chunks (random-weight latency benchmarks only:
-    with random weights greedy decoding usually runs to ``fast_max_decode_len``, so the FAST rows
-    measure the worst-case decode length). Returns its directory (a temporary one)."""
-    import tempfile
-
-    from ..tokenizers.fast import FASTTokenizer, smooth_action_chunks
-
-    out = tempfile.mkdtemp(prefix="contextvla-bench-fast-")
-    FASTTokenizer.fit(smooth_action_chunks(512, horizon, dim, seed), vocab_size=vocab_size, scale=10.0).save(out)
-    return out
-
-
-def build_policy(cfg: ContextVLAConfig, device: str = "cpu", dtype: str = "float32", seed: int = 0):
-    """Random weights, created directly on ``device`` (fast for the pi0 dims on a GPU); backbone
-    and head in ``dtype``, normalization in float32."""
-    from ..policy import ContextVLAPolicy
-
-    torch.manual_seed(seed)
-    with torch.device(device):
-        policy = ContextVLAPolicy(cfg, load_backbone_weights=False)
-    policy.backbone.to(DTYPES[dtype])
-    policy.head.to(DTYPES[dtype])
-    return policy.eval()
-
-
-def shared_view(policy: Any, **overrides: Any) -> Any:
-    """The same policy (the very same modules and weights) under another config.
-
-    Only for fields that do not change parameter shapes (``mode``, ``num_frames``,
-    ``compress_layer``, ``frame_stride``, ``n_action_steps``). The view gets its own history/queue.
-    """
-    view = copy.copy(policy)  # shallow: ``_modules`` / ``_parameters`` are shared, not copied
-    view.config = policy.config.replace(**overrides)
-    view._history = FrameHistory(view.config.num_frames, view.config.frame_stride)
-    view._queue = deque()
-    return view
-
-
-def summarize(samples_ms: Sequence[float]) -> dict[str, Any]:
-    xs = sorted(float(x) for x in samples_ms)
-    if not xs:
-        return {"median_ms": None, "p90_ms": None, "mean_ms": None, "min_ms": None, "samples_ms": []}
-
-    def q(p: float) -> float:  # linear interpolation between order statistics
-        pos = p * (len(xs) - 1)
-        lo = int(pos)
-        hi = min(lo + 1, len(xs) - 1)
-        return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
-
-    return {"median_ms": q(0.5), "p90_ms": q(0.9), "mean_ms": sum(xs) / len(xs), "min_ms": xs[0],
-            "samples_ms": [round(x, 3) for x in samples_ms]}
-
-
-def machine_info(device: str) -> dict[str, Any]:
-    info = {"platform": platform.platform(), "machine": platform.machine(), "python": platform.python_version(),
-            "torch": torch.__version__, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads()}
-    if device.startswith("cuda") and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(torch.device(device))
-    return info
-
-
-def sync(device: torch.device | str) -> None:
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def bar_chart(path: str | Path, title: str, labels: Sequence[str], values: Sequence[float],
-              errors: Sequence[float] | None = None, ylabel: str = "ms", second: dict[str, Any] | None = None) -> Path:
-    """A PNG bar chart (``second``: an optional second panel with the same labels)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    panels = [(title, values, errors, ylabel)]
-    if second:
-        panels.append((second["title"], second["values"], second.get("errors"), second["ylabel"]))
-    fig, axes = plt.subplots(1, len(panels), figsize=(max(5.0, 1.3 * len(labels)) * len(panels), 4.2), squeeze=False)
-    for ax, (t, vals, errs, yl) in zip(axes[0], panels):
-        vals = [float("nan") if v is None else v for v in vals]
-        bars = ax.bar(range(len(labels)), vals, yerr=errs, capsize=4, color="#4a78b5")
-        ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right")
-        ax.set_ylabel(yl)
-        ax.set_title(t, fontsize=10)
-        for bar, v in zip(bars, vals):
-            if not math.isnan(v):
-                ax.annotate(f"{v:.1f}", (bar.get_x() + bar.get_width() / 2, v), ha="center", va="bottom", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 # ----------------------------------------------------------------------------------------------
@@ -304,16 +185,14 @@ def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at:
             t0 = now()
             obs = policy.prepare_observation(batch)
             t1 = now()
-            emb, past, joint, vision_ms, past_ms = _vision_and_past(policy, obs, cached_past, now)
+            how = context.plan(bb, cfg)
+            current, past, window, vision_ms, past_ms = _vision_and_past(policy, how, obs, cached_past, now)
             marks.clear()
             t3 = now()
             text = bb.embed_text(obs["text_ids"])
-            if cfg.uses_memory:  # the history is folded into emb: single's VLM path
-                prefix = context.encode_current(bb, cfg, None, emb, text, obs["text_valid"])
-            elif joint:  # the past sees the present: one sequence (its past blocks are in the current columns)
-                prefix = context.encode_joint(bb, cfg, emb, obs["frame_pad"], text, obs["text_valid"])
-            else:
-                prefix = context.encode_current(bb, cfg, past, emb[:, -1], text, obs["text_valid"])
+            # joint: the past sees the present, one sequence (its past blocks are in the current columns)
+            prefix = context.encode_call(bb, cfg, how, current, past, text, obs["text_valid"], window=window,
+                                         frame_pad=obs["frame_pad"])
             t4 = now()
             policy.decode(prefix, obs["state"], noise)
             t5 = now()
@@ -326,27 +205,23 @@ def phases_of(policy: Any, batch: dict[str, Any], noise: torch.Tensor, split_at:
             "expert_ms": (t5 - t4) * 1e3, "total_ms": (t5 - t0) * 1e3}
 
 
-def _vision_and_past(policy: Any, obs: dict[str, Any], cached_past: Any, now: Callable[[], float]):
-    """The vision tower and the past's work of one call: (image tokens, past, joint, vision ms, past ms)."""
+def _vision_and_past(policy: Any, how: Any, obs: dict[str, Any], cached_past: Any, now: Callable[[], float]):
+    """The vision tower and the past's work of one call (the first three stages of ``context.encode``):
+    (the current frame's image tokens, the past, the window for the joint path, vision ms, past ms)."""
     cfg, bb = policy.config, policy.backbone
     images, pad = obs["images"], obs["frame_pad"]
-    if cached_past is not None or (cfg.past_layers == 0 and not cfg.uses_memory):
+    if cached_past is not None or how.path == CURRENT:
         images = images[:, -1:]
     t = now()
-    if cfg.uses_memory:
-        feats = context.memory_features(bb, cfg, images)
-        t_feats = now()
-        past = cached_past if cached_past is not None else context.memory_past(bb, cfg, feats[:, :-1], pad[:, :-1])
-        t_past = now()
-        emb = context.memory_current(bb, cfg, past, feats[:, -1])  # the current frame's space-time layers
-        return emb, None, False, (t_feats - t + now() - t_past) * 1e3, (t_past - t_feats) * 1e3
-    emb = context.embed_frames(bb, images)
-    t_vision = now()
+    feats = context.embed_window(bb, cfg, how, images)
+    t_feats = now()
     past = cached_past
-    joint = bool(cfg.past_layers) and not context.past_is_cacheable(cfg, context.native_attention(bb))
-    if cached_past is None and cfg.past_layers and not joint:
-        past = context.encode_past(bb, cfg, emb[:, :-1], pad[:, :-1])
-    return emb, past, joint, (t_vision - t) * 1e3, (now() - t_vision) * 1e3
+    if cached_past is None and how.path in (SPLIT, MEMORY):
+        past = context.prepare_past(bb, cfg, how, feats[:, :-1], pad[:, :-1])
+    t_past = now()
+    current = context.current_tokens(bb, cfg, how, feats[:, -1], past)  # mem: the current frame's space-time layers
+    window = feats if how.path == JOINT else None
+    return current, past, window, (t_feats - t + now() - t_past) * 1e3, (t_past - t_feats) * 1e3
 
 
 def phase_table(views: dict[str, Any], batch: dict[str, Any], noise: torch.Tensor, reps: int) -> dict[str, Any]:

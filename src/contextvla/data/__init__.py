@@ -8,8 +8,9 @@ from .compat import check_compatible, compatibility_problems
 from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError, SampleError
 from .reader import DatasetMeta, LeRobotDataset, resolve_root
 from .stats import RunningStats, compute_stats
+from .indexing import chunk_deltas, clamp_window, frame_deltas
 from .verify import Report, verify_dataset
-from .windows import MultiFrameDataset, chunk_deltas, clamp_window, frame_deltas
+from .windows import MultiFrameDataset
 from .writer import LeRobotWriter
 
 __all__ = [

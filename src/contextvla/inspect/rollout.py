@@ -45,15 +45,15 @@ class EpisodeInspection:
     steps_sampled: list[int] = field(default_factory=list)
     windows: int = 0
     windows_without_past: int = 0
+    windows_unlabelled: int = 0
     expert_success: bool = False
     expert_partial_success: bool = False
 
 
 def new_accumulator(policy: Any) -> ContextAttention:
     cfg = policy.config
-    heads = policy.head.expert.config.num_attention_heads if cfg.action_head == "flow" else None
-    if cfg.action_head == "fast":
-        heads = cfg.backbone.text.num_attention_heads
+    layers = policy.head.suffix_layers(policy.backbone)  # the head's own attention over the prefix, if any
+    heads = None if layers is None else layers[0].self_attn.config.num_attention_heads
     return ContextAttention(cfg.num_layers, cfg.compress_layer, cfg.backbone.text.num_attention_heads, heads)
 
 
@@ -90,7 +90,7 @@ def inspect_episode(policy: Any, env: Any, expert: Any, task: str, episode: int,
                     every: int = 5) -> EpisodeInspection:
     """One expert episode with the policy tracing every ``every``-th window (see the module docstring)."""
     from contextvla.eval.checks import to_policy_observation
-    from contextvla.eval.harness import seed_everything
+    from contextvla.eval.build import seed_everything
 
     cfg = policy.config
     res = EpisodeInspection(episode=episode, seed=seed, attention=new_accumulator(policy))
@@ -106,13 +106,16 @@ def inspect_episode(policy: Any, env: Any, expert: Any, task: str, episode: int,
             trace = trace_window(policy, batch)
             res.attention.add(trace.prefix, trace.prefix_calls, trace.suffix_calls, trace.has_past)
             res.windows += 1
-            if bool(trace.has_past[0]):
+            label = phase_label(key, info)
+            if not bool(trace.has_past[0]):
+                res.windows_without_past += 1
+            elif label is None:  # a step the task's label leaves out (cue-place: the light still on)
+                res.windows_unlabelled += 1
+            else:
                 for name, x in window_features(trace, cfg.compress_layer, cfg.num_layers).items():
                     res.features.setdefault(name, []).append(x[0].numpy())
-                res.labels.append(phase_label(key, info))
+                res.labels.append(label)
                 res.steps_sampled.append(t)
-            else:
-                res.windows_without_past += 1
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
         res.steps = t + 1
         if terminated or truncated:
