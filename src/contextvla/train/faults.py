@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .setup import DataLoadError, NonFiniteLossError, TrainError
+from .setup import DataLoadError, NonFiniteLossError, TrainError, unreadable_report  # noqa: F401 (re-export)
 
 NONFINITE_NAME = "nonfinite_batches.json"
 
@@ -71,19 +71,6 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
     shown = "".join(f"\n  {line}" for line in lines[:20]) + (f"\n  ... and {len(lines) - 20} more" if len(lines) > 20 else "")
     return keep, [f"dataset.skip_bad_episodes: training on {len(keep)} of {len(wanted)} episodes; skipped "
                   f"{len(bad)} with errors: {format_ranges(bad, limit=50)} ({report.summary()}):{shown}"]
-
-
-def unreadable_report(path: str | None) -> str:
-    """The verify report of a local dataset the reader could not open (appended to its error)."""
-    if not path or not Path(path).is_dir():
-        return ""
-    from ..data.verify import verify_dataset
-
-    try:
-        report = verify_dataset(path)
-    except Exception:  # pragma: no cover - the check itself must never hide the reader's error
-        return ""
-    return "\n" + report.format(limit=30) if report.problems else ""
 
 
 # ----------------------------------------------------------------------------------------------

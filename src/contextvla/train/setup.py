@@ -7,6 +7,7 @@ import dataclasses
 import math
 import re
 import warnings
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -133,8 +134,6 @@ def open_dataset(cfg: TrainConfig):
     except FileNotFoundError as e:
         raise TrainError(f"dataset {d.path!r}: {e}") from e
     except (DatasetFormatError, ValueError, KeyError, OSError) as e:
-        from .faults import unreadable_report
-
         raise TrainError(f"dataset {d.path!r} is not a readable LeRobot v3.0 dataset: {e}"
                          f"{unreadable_report(d.path)}") from e
     try:
@@ -369,3 +368,16 @@ def count_parameters(policy: nn.Module) -> dict[str, int]:
     total = sum(p.numel() for p in policy.parameters())
     trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     return {"total": total, "trainable": trainable, "frozen": total - trainable}
+
+
+def unreadable_report(path: str | None) -> str:
+    """The verify report of a local dataset the reader could not open (appended to its error)."""
+    if not path or not Path(path).is_dir():
+        return ""
+    from ..data.verify import verify_dataset
+
+    try:
+        report = verify_dataset(path)
+    except Exception:  # pragma: no cover - the check itself must never hide the reader's error
+        return ""
+    return "\n" + report.format(limit=30) if report.problems else ""
