@@ -44,7 +44,10 @@ consumer's stream waits for the producer's event), so nothing else needs to wait
 
 Several ``StreamingPolicy`` objects may share one policy (e.g. one per client connection): the
 policy is only read; each wrapper owns its history, queue, prepared cache, worker and stream.
-The policy should be in eval mode (as for ``ContextVLAPolicy.select_action``).
+The policy should be in eval mode (as for ``ContextVLAPolicy.select_action``). ``defer=True``
+(the server's batching, ``inference.batched``): the next call's past is not computed by the
+wrapper but left pending (``take_pending``), so that one batched call prepares several wrappers'
+pasts; a call that needs a past still pending computes it itself.
 """
 
 from __future__ import annotations
@@ -132,10 +135,13 @@ class StreamingPolicy:
     [0, 1] or uint8, ``observation.state`` (B, state_dim) and ``task`` (list of B str).
     """
 
-    def __init__(self, policy: Any, *, background: bool = False, next_call_in: int | None = None):
+    def __init__(self, policy: Any, *, background: bool = False, next_call_in: int | None = None,
+                 defer: bool = False):
         self.policy = policy
         self.config = policy.config
-        self.background = bool(background)
+        self.defer = bool(defer)  # leave the next call's past (and past frames' tokens) to a batch
+        self.background = bool(background) and not self.defer
+        self._pending: tuple[list[_Frame], list[bool], Future] | None = None
         self.next_call_in = int(next_call_in or self.config.n_action_steps)
         if self.next_call_in < 1:
             raise ValueError(f"next_call_in={self.next_call_in} must be >= 1")
@@ -178,7 +184,7 @@ class StreamingPolicy:
         self._by_step.clear()
         self._queue.clear()
         self._last_action = None
-        self._prepared = None
+        self._prepared = self._pending = None
         self._next_call = 0
         self._batch_size = None
         with self._lock:
@@ -212,9 +218,23 @@ class StreamingPolicy:
         ``rtc``: real-time chunking inputs (``contextvla.heads.rtc.RTCInputs``) for the head.
         """
         chunk = self.begin_chunk(obs, noise=noise, rtc=rtc, hold_action=self._last_action)()
-        # the client executes the chunk's first `next_call_in` actions before it asks again
-        self._last_action = chunk[:, min(self.next_call_in, chunk.shape[1]) - 1]
+        self.end_chunk(chunk)
         return chunk
+
+    def end_chunk(self, chunk: torch.Tensor) -> None:
+        """After ``predict_chunk``'s chunk (or a batched one): the client executes its first ``next_call_in``
+        actions before it asks again; the last of them is what FAST's "hold" fallback repeats."""
+        self._last_action = chunk[:, min(self.next_call_in, chunk.shape[1]) - 1]
+
+    @property
+    def last_action(self) -> torch.Tensor | None:
+        return self._last_action
+
+    def take_pending(self) -> tuple[list[_Frame], list[bool], Future] | None:
+        """``defer=True``: the next call's past left to the caller (its frames, pad flags, and the future
+        to resolve with its ``prepare_past`` output; None when nothing waits)."""
+        pending, self._pending = self._pending, None
+        return pending if pending is not None and not pending[2].done() else None
 
     @torch.no_grad()
     def begin_chunk(self, obs: Mapping[str, Any], noise: torch.Tensor | None = None, rtc: Any = None,
@@ -283,7 +303,8 @@ class StreamingPolicy:
     def _after_push(self, frame: _Frame) -> None:
         """A push without a call: embed the frame off the path, and prepare the next call if possible."""
         if self._uses_past:
-            self._submit(lambda: self._embed([frame]))
+            if not self.defer:  # deferred: the batch embeds the waiting frames of several wrappers at once
+                self._submit(lambda: self._embed([frame]))
             self._maybe_prepare()
 
     def _embed(self, frames: list[_Frame]) -> None:
@@ -355,6 +376,7 @@ class StreamingPolicy:
             self._embed([frame])  # the current frame: the only vision-tower work on the path
             if how.uses_past:
                 if job.prepared is not None:
+                    self._resolve_pending(job.prepared.future)
                     tw = _now()
                     past = job.prepared.future.result()
                     waited, hit = (_now() - tw) * 1e3, True
@@ -402,7 +424,18 @@ class StreamingPolicy:
             return
         items = [self._by_step[max(i, 0)] for i in idx]
         pads = [i < 0 for i in idx]
+        if self.defer:
+            self._pending = (items, pads, Future())
+            self._prepared = _Prepared(key, self._pending[2])
+            return
         self._prepared = _Prepared(key, self._submit(lambda: self._encode_past(items, pads)))
+
+    def _resolve_pending(self, fut: Future) -> None:
+        """A deferred past that no batch prepared: computed here, on the call's path (same result)."""
+        pending = self._pending
+        if not fut.done() and pending is not None and pending[2] is fut:
+            self._pending = None
+            fut.set_result(self._timed(lambda: self._encode_past(pending[0], pending[1]), None))
 
     def _submit(self, fn: Callable[[], Any]) -> Future:
         if not self.background:

@@ -48,6 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--error-format", choices=("text", "dict"), default="text",
                    help="text: errors as text frames (openpi-client raises RuntimeError; default); "
                         "dict: a msgpack {'error': ...} reply that infer() returns")
+    p.add_argument("--batch-window-ms", type=float, default=None, metavar="MS",
+                   help="batch the calls of several connections that arrive within MS milliseconds into one forward "
+                        "(each robot keeps its own history and cache; off by default; serve/batching.py)")
+    p.add_argument("--max-batch", type=int, default=16, help="most calls in one batched forward (default 16)")
     p.add_argument("--no-warmup", action="store_true", help="skip the dummy inference run before serving")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
@@ -89,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
                           mapping=mapping, history=args.history, seed=args.seed, use_cache=not args.no_cache,
                           workers=args.workers, error_format=args.error_format,
                           max_connections=args.max_connections,
-                          background={"auto": None, "inline": False, "background": True}[args.prepare])
+                          background={"auto": None, "inline": False, "background": True}[args.prepare],
+                          batch_window_ms=args.batch_window_ms, max_batch=args.max_batch)
     if not args.no_warmup:
         try:
             ms = server.warmup()

@@ -66,7 +66,11 @@ k-th draw of ``torch.randn((1, action_horizon, max_action_dim), generator=g)``, 
 seed an episode is reproducible (``Session.sample_noise``).
 
 Inference runs in a thread pool (``workers`` threads) so the event loop keeps serving other
-connections, handshakes and ``/healthz`` while a slow client's chunk is computed. Binds
+connections, handshakes and ``/healthz`` while a slow client's chunk is computed. With
+``batch_window_ms`` set (``contextvla serve --batch-window-ms 5``), the calls of several
+connections that arrive within that window run as ONE forward instead, each robot with its own
+history, cache, noise and RTC inputs (``serve/batching.py``; off by default); the reply's
+``server_timing`` then also has ``batch_wait_ms`` and ``batch_rows``. Binds
 127.0.0.1 unless told otherwise. ``stop()`` / SIGINT / SIGTERM: stop accepting, close open
 connections with code 1001 (going away), let running inferences finish, then return.
 """
@@ -88,154 +92,18 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from ..history import FrameHistory
 from ..io_keys import IMAGE_KEY
 from . import rtc as rtc_field
+from .batching import BatchScheduler, InternalError, Request
 from .mapping import CONTROL_KEYS, ObservationError, ObservationMapping, convert_observation, flatten
+from .session import Session, _streaming_class
 from .wire import packb, unpackb
+
+__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "PolicyServer", "Session"]
 
 logger = logging.getLogger("contextvla.serve")
 
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
-
-
-# ----------------------------------------------------------------------------------------------
-# one connection = one episode
-# ----------------------------------------------------------------------------------------------
-def _streaming_class():
-    try:
-        from ..inference import StreamingPolicy
-    except ImportError:
-        return None
-    return StreamingPolicy
-
-
-class Session:
-    """Per-connection state: frame history (or the streaming cache), noise generator, counters.
-
-    ``step(batch)`` takes a converted batch of one (see ``mapping.convert_observation``) and
-    returns the un-normalized chunk (H, action_dim) as float32 numpy. Sessions share the
-    policy's weights and never touch the policy's own history / action queue.
-    """
-
-    def __init__(self, policy, *, history: str = "server", seed: int | None = None, use_cache: bool = True,
-                 background: bool | None = None):
-        if history not in ("server", "client"):
-            raise ValueError(f"history must be 'server' or 'client', got {history!r}")
-        self.policy = policy
-        self.config = policy.config
-        self.history = history
-        self.seed = seed
-        self.generator = torch.Generator()
-        self.stream = None
-        self.frames: FrameHistory | None = None
-        if history == "server":
-            cls = _streaming_class() if use_cache else None
-            if cls is not None:
-                if background is None:  # off-path preparation pays on a GPU; on a CPU it competes for the cores
-                    background = policy.device.type == "cuda"
-                try:
-                    self.stream = cls(policy, background=background)
-                except (ValueError, NotImplementedError) as e:  # a mode the cache does not support
-                    logger.info("streaming cache unavailable (%s); using uncached inference", e)
-            if self.stream is None:
-                self.frames = FrameHistory(self.config.num_frames, self.config.frame_stride)
-        self.frames_seen = 0
-        self.chunks = 0
-        self.last_frame_index: int | None = None
-        self._last_chunk_frame: int | None = None
-        self.timings: dict[str, Any] = {}
-        self.reset()
-
-    def close(self) -> None:
-        """Release the streaming cache's worker (the connection is gone)."""
-        if self.stream is not None and hasattr(self.stream, "close"):
-            self.stream.close()
-
-    @property
-    def cached(self) -> bool:
-        return self.stream is not None
-
-    def reset(self) -> None:
-        if self.seed is None:
-            self.generator.seed()
-        else:
-            self.generator.manual_seed(int(self.seed))
-        if self.stream is not None:
-            self.stream.reset()
-        if self.frames is not None:
-            self.frames.reset()
-        self.frames_seen = 0
-        self.chunks = 0
-        self.last_frame_index = None
-        self._last_chunk_frame = None
-        self.timings = {}
-        self.warned = False
-
-    def sample_noise(self) -> torch.Tensor:
-        cfg = self.config
-        return torch.randn((1, cfg.action_horizon, cfg.max_action_dim), generator=self.generator)
-
-    def check_frame_index(self, frame_index: Any) -> str | None:
-        if frame_index is None:
-            return None
-        try:
-            fi = int(frame_index)
-        except (TypeError, ValueError):
-            raise ObservationError(f"frame_index: expected an int, got {frame_index!r}") from None
-        last, self.last_frame_index = self.last_frame_index, fi
-        if last is None or self.history != "server":
-            return None
-        if fi == 0:
-            return ("frame_index restarted at 0 without 'reset': True; the history still holds the previous "
-                    "episode's frames")
-        if fi != last + 1:
-            return (f"frame_index jumped from {last} to {fi}: the server-side history assumes one message per "
-                    "control step (with openpi's ActionChunkBroker the server sees only every H-th frame); send "
-                    "every frame (infer=False when no actions are needed) or use client-side history")
-        return None
-
-    def step(self, batch: Mapping[str, Any], *, infer: bool = True, rtc: Any = None) -> np.ndarray | None:
-        """``rtc``: ``RTCInputs`` for real-time chunking (None: plain sampling)."""
-        device = self.policy.device
-        with torch.no_grad():
-            if self.history == "client":
-                self.frames_seen += 1
-                if not infer:
-                    return None
-                noise = self.sample_noise().to(device)
-                chunk = self.policy.predict_action_chunk(batch, noise=noise, rtc=rtc)
-            elif self.stream is not None:
-                self.frames_seen += 1
-                if not infer:
-                    self.stream.push_observation(batch)
-                    return None
-                # the cache prepares the past for the call it expects next: guess the client's cadence
-                # (frames between two chunk requests) from the last two requests; a wrong guess is only slower
-                if self._last_chunk_frame is not None:
-                    self.stream.next_call_in = max(1, self.frames_seen - self._last_chunk_frame)
-                self._last_chunk_frame = self.frames_seen
-                noise = self.sample_noise().to(device)
-                chunk = self.stream.predict_chunk(batch, noise=noise, rtc=rtc)
-                t = getattr(self.stream, "timings", {}) or {}
-                self.timings = {k: float(t[k]) for k in ("critical_ms", "waited_ms", "prepare_ms") if k in t}
-                if t.get("cache_hit") is not None:
-                    self.timings["cache_hit"] = bool(t["cache_hit"])
-            else:
-                frames = {IMAGE_KEY.format(c): batch[IMAGE_KEY.format(c)] for c in self.config.cameras}
-                self.frames.push(frames)
-                self.frames_seen += 1
-                if not infer:
-                    return None
-                items, pads = self.frames.window()
-                full = {k: v for k, v in batch.items() if not k.startswith("observation.images.")}
-                for key in frames:
-                    full[key] = torch.stack([it[key] for it in items], dim=1)
-                    full[key + "_is_pad"] = torch.tensor(pads, dtype=torch.bool)[None]
-                noise = self.sample_noise().to(device)
-                chunk = self.policy.predict_action_chunk(full, noise=noise, rtc=rtc)
-        self.chunks += 1
-        return chunk[0].detach().to("cpu", torch.float32).numpy()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,7 +151,8 @@ class PolicyServer:
                  max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES, mapping: ObservationMapping | None = None,
                  history: str = "server", seed: int | None = None, use_cache: bool = True, workers: int = 4,
                  error_format: str = "text", max_connections: int | None = 64, background: bool | None = None,
-                 default_prompt: str | None = None, extra_metadata: Mapping[str, Any] | None = None):
+                 default_prompt: str | None = None, extra_metadata: Mapping[str, Any] | None = None,
+                 batch_window_ms: float | None = None, max_batch: int = 16):
         if history not in ("server", "client"):
             raise ValueError(f"history must be 'server' or 'client', got {history!r}")
         if error_format not in ("text", "dict"):
@@ -306,6 +175,10 @@ class PolicyServer:
         self.error_format = error_format
         self.max_connections = max_connections
         self.extra_metadata = dict(extra_metadata or {})
+        if batch_window_ms is not None and (batch_window_ms < 0 or max_batch < 1):
+            raise ValueError(f"batch_window_ms={batch_window_ms} must be >= 0 and max_batch={max_batch} >= 1")
+        self.batch_window_ms, self.max_batch = batch_window_ms, int(max_batch)
+        self._scheduler: BatchScheduler | None = None
         self._streaming = history == "server" and use_cache and _streaming_class() is not None
         self._connections: set[Any] = set()
         self._executor: ThreadPoolExecutor | None = None
@@ -328,6 +201,15 @@ class PolicyServer:
         return f"ws://{self.host}:{self._port}"
 
     @property
+    def batching(self) -> bool:
+        return self.batch_window_ms is not None
+
+    def _session(self, **kw: Any) -> Session:
+        kw.setdefault("seed", self.seed)
+        return Session(self.policy, history=self.history, use_cache=self.use_cache, background=self.background,
+                       defer=self.batching, **kw)
+
+    @property
     def metadata(self) -> dict[str, Any]:
         """Sent to every client on connect (msgpack), and by ``GET /metadata`` (JSON)."""
         from .. import __version__
@@ -346,6 +228,8 @@ class PolicyServer:
             "mapping": self.mapping.to_dict(), "control_keys": list(CONTROL_KEYS),
             "rtc": rtc_field.metadata(self.policy),
             "max_message_bytes": self.max_message_bytes, "error_format": self.error_format,
+            "batching": ({"window_ms": self.batch_window_ms, "max_batch": self.max_batch}
+                         if self.batching else None),
         }
         md.update(self.extra_metadata)
         return md
@@ -362,8 +246,7 @@ class PolicyServer:
         batch: dict[str, Any] = {IMAGE_KEY.format(c): torch.zeros(*lead, 3, h, w) for c in cfg.cameras}
         batch["observation.state"] = torch.zeros(1, cfg.state_dim)
         batch["task"] = [self.mapping.default_prompt or "warm up"]
-        session = Session(self.policy, history=self.history, seed=0, use_cache=self.use_cache,
-                          background=self.background)
+        session = self._session(seed=0)
         t = time.perf_counter()
         try:
             session.step(batch)
@@ -442,7 +325,10 @@ class PolicyServer:
             infer = bool(obs.get("infer", True))
             data_keys = [k for k in obs if k not in CONTROL_KEYS]
             if reset and not data_keys:  # a bare reset
-                session.reset()
+                if self._scheduler is not None:  # the session's state lives on the scheduler's thread
+                    self._scheduler.submit(Request(session, None, reset=True)).result()
+                else:
+                    session.reset()
                 timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
                 reply = {"actions": None, "reset": True, "frames_seen": 0, "server_timing": timing}
                 if request_id is not None:
@@ -455,18 +341,29 @@ class PolicyServer:
             batch = convert_observation(obs, self.mapping, image_size=self.config.image_size,
                                         state_dim=self.config.state_dim, frames=frames)
             rtc = rtc_field.parse_rtc(rtc_raw, self.policy) if (rtc_raw is not None and infer) else None
-            if reset:
-                session.reset()
-            warning = session.check_frame_index(frame_index)
             t_infer = time.perf_counter()
-            try:
-                actions = session.step(batch, infer=infer, rtc=rtc)
-            except Exception as e:
-                logger.exception("inference failed; resetting this connection's episode")
-                session.reset()
-                msg = f"internal error: {type(e).__name__}: {e} (this connection's episode was reset)"
-                timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-                return self._error_reply(msg, type(e).__name__, timing, request_id)
+            if self._scheduler is not None:  # reset, frame_index check and the call on the scheduler's thread
+                try:
+                    result = self._scheduler.submit(Request(session, batch, infer=infer, rtc=rtc, reset=reset,
+                                                            frame_index=frame_index)).result()
+                except InternalError as e:  # the scheduler has reset the episode
+                    msg = f"internal error: {e} (this connection's episode was reset)"
+                    timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+                    return self._error_reply(msg, type(e.error).__name__, timing, request_id)
+                actions, warning = result.actions, result.warning
+                timing.update(result.timing)
+            else:
+                if reset:
+                    session.reset()
+                warning = session.check_frame_index(frame_index)
+                try:
+                    actions = session.step(batch, infer=infer, rtc=rtc)
+                except Exception as e:
+                    logger.exception("inference failed; resetting this connection's episode")
+                    session.reset()
+                    msg = f"internal error: {type(e).__name__}: {e} (this connection's episode was reset)"
+                    timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+                    return self._error_reply(msg, type(e).__name__, timing, request_id)
             timing["infer_ms"] = (time.perf_counter() - t_infer) * 1e3
             if actions is not None:
                 timing.update(session.timings)
@@ -495,8 +392,7 @@ class PolicyServer:
         self._connections.add(ws)
         conn = None
         try:
-            conn = _Conn(Session(self.policy, history=self.history, seed=self.seed, use_cache=self.use_cache,
-                                 background=self.background))
+            conn = _Conn(self._session())
             logger.info("connection from %s (%d open)", peer, len(self._connections))
             await ws.send(packb(self.metadata))
             loop = asyncio.get_running_loop()
@@ -530,7 +426,12 @@ class PolicyServer:
 
         self._loop = asyncio.get_running_loop()
         self._stop = stop or asyncio.Event()
-        self._executor = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="contextvla-infer")
+        workers = self.workers
+        if self.batching:  # worker threads only decode and wait for the scheduler: one per connection
+            workers = max(workers, self.max_connections or 64)
+            self._scheduler = BatchScheduler(window_ms=self.batch_window_ms, max_batch=self.max_batch,
+                                             expected=lambda: len(self._connections)).start()
+        self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="contextvla-infer")
         try:
             async with serve(self._handler, self.host, self._port, process_request=self._process_request,
                              max_size=self.max_message_bytes, compression=None) as server:
@@ -544,6 +445,9 @@ class PolicyServer:
                 await server.wait_closed()
         finally:
             self._executor.shutdown(wait=True, cancel_futures=True)
+            if self._scheduler is not None:
+                self._scheduler.stop()
+                self._scheduler = None
 
     def serve_forever(self) -> None:
         """Blocking; SIGINT / SIGTERM shut the server down gracefully."""
