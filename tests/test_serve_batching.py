@@ -278,3 +278,14 @@ def test_server_batches_a_fleet_fairly_over_websockets(fast_dir):
                                         frames=None)
             np.testing.assert_allclose(got[r][t]["actions"], alone.step(batch), rtol=0, atol=1e-6)
             assert got[r][t]["frames_seen"] == t + 1
+
+
+def test_fleet_benchmark_runs_and_writes_json_and_png(tmp_path):
+    from contextvla.bench import fleet
+
+    res = fleet.run_fleet(preset="tiny", robots=[1, 2], seconds=1.0, warmup_calls=1, hz=5.0, log=lambda s: None)
+    assert [(r["batching"], r["robots"]) for r in res["results"]] == [("off", 1), ("off", 2), ("on", 1), ("on", 2)]
+    assert all(r["calls"] > 0 and r["p99_ms"] >= r["p50_ms"] > 0 for r in res["results"])
+    assert "at_2" in res["summary"] and "largest_n_meeting_rate_on" in res["summary"]
+    out, png = fleet.write_outputs(res, tmp_path / "fleet.json")
+    assert out.exists() and (png is None or png.exists())

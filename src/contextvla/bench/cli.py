@@ -1,4 +1,4 @@
-"""``contextvla bench latency | train | flops | memory | data | soak``: JSON benchmarks (a PNG next to most).
+"""``contextvla bench latency | train | flops | memory | data | soak | fleet``: JSON benchmarks (a PNG next to most).
 
 Examples::
 
@@ -9,6 +9,7 @@ Examples::
     contextvla bench flops --preset pi0 --frames 8 --out outputs/bench/flops-pi0.json   # counted, no weights
     contextvla bench memory --preset pi0 --measured outputs/finetune-memory/*.json --out outputs/bench/memory.json
     contextvla bench soak --minutes 10 --out outputs/bench/soak.json      # the server under load and faults
+    contextvla bench fleet --preset cpu-small --robots 1,2,4,8,16 --out outputs/bench/fleet.json   # batching off / on
 """
 
 from __future__ import annotations
@@ -142,6 +143,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     so.add_argument("--in-process", action="store_true",
                     help="serve from a thread of this process (no start-up; resources then include the clients')")
     so.add_argument("--out", default="outputs/bench/soak.json", help="JSON output (PNG next to it)")
+    fe = sub.add_parser("fleet", help="N robots streaming to one server at a fixed rate, batching off and on: "
+                                      "calls/s, p50 / p99 latency, the largest N meeting the rate (JSON + PNG)",
+                        description="contextvla/bench/fleet.py: one in-process server, N websocket robots per run.")
+    fe.add_argument("--preset", default="cpu-small", help="random policy of this preset (default cpu-small)")
+    fe.add_argument("--layers", type=int, default=None,
+                    help="keep only this many vision / VLM / expert blocks (e.g. pi0 widths on a CPU)")
+    fe.add_argument("--frames", type=int, default=None, help="frames per window (default: the preset's)")
+    fe.add_argument("--mode", default="contextvla")
+    fe.add_argument("--head", default="flow")
+    fe.add_argument("--robots", default="1,2,4,8,16", help="comma-separated fleet sizes (default 1,2,4,8,16)")
+    fe.add_argument("--hz", type=float, default=10.0, help="control rate per robot (default 10)")
+    fe.add_argument("--infer-every", type=int, default=1, help="a call every N-th frame (default 1: every frame)")
+    fe.add_argument("--seconds", type=float, default=15.0, help="measured seconds per fleet size (default 15)")
+    fe.add_argument("--warmup-calls", type=int, default=3, help="unmeasured calls per robot first (default 3)")
+    fe.add_argument("--window-ms", type=float, default=5.0, help="the batching window (default 5 ms)")
+    fe.add_argument("--max-batch", type=int, default=16, help="most calls per batched forward (default 16)")
+    fe.add_argument("--settings", default="off,on", help="batching settings to run (default off,on)")
+    fe.add_argument("--workers", type=int, default=4, help="server threads with batching off (default 4)")
+    fe.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    fe.add_argument("--device", default="cpu")
+    fe.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"))
+    fe.add_argument("--out", default="outputs/bench/fleet.json", help="JSON output (PNG next to it)")
     parser.set_defaults(_bench_parser=parser)
 
 
@@ -184,6 +207,8 @@ def run(args: argparse.Namespace) -> int:
             return _memory(args)
         if cmd == "soak":
             return _soak(args)
+        if cmd == "fleet":
+            return _fleet(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -283,3 +308,17 @@ def _soak(args: argparse.Namespace) -> int:
     out, png = soak.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
     return 0 if result["ok"] else 1
+
+
+def _fleet(args: argparse.Namespace) -> int:
+    from . import fleet
+
+    result = fleet.run_fleet(preset=args.preset, robots=[int(x) for x in _csv(args.robots)], hz=args.hz,
+                             seconds=args.seconds, warmup_calls=args.warmup_calls, window_ms=args.window_ms,
+                             max_batch=args.max_batch, mode=args.mode, head=args.head, layers=args.layers,
+                             frames=args.frames, workers=args.workers, threads=args.threads, device=args.device,
+                             dtype=args.dtype, infer_every=args.infer_every, settings=_csv(args.settings))
+    print(fleet.format_summary(result))
+    out, png = fleet.write_outputs(result, args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0

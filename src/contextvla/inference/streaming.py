@@ -44,10 +44,8 @@ consumer's stream waits for the producer's event), so nothing else needs to wait
 
 Several ``StreamingPolicy`` objects may share one policy (e.g. one per client connection): the
 policy is only read; each wrapper owns its history, queue, prepared cache, worker and stream.
-The policy should be in eval mode (as for ``ContextVLAPolicy.select_action``). ``defer=True``
-(the server's batching, ``inference.batched``): the next call's past is not computed by the
-wrapper but left pending (``take_pending``), so that one batched call prepares several wrappers'
-pasts; a call that needs a past still pending computes it itself.
+The policy should be in eval mode. ``defer=True`` (the server's batching, ``inference.batched``):
+the next call's past is left pending (``take_pending``) for one batched call over several wrappers.
 """
 
 from __future__ import annotations
@@ -226,9 +224,7 @@ class StreamingPolicy:
         actions before it asks again; the last of them is what FAST's "hold" fallback repeats."""
         self._last_action = chunk[:, min(self.next_call_in, chunk.shape[1]) - 1]
 
-    @property
-    def last_action(self) -> torch.Tensor | None:
-        return self._last_action
+    last_action = property(lambda self: self._last_action)  # what the next call's "hold" would repeat
 
     def take_pending(self) -> tuple[list[_Frame], list[bool], Future] | None:
         """``defer=True``: the next call's past left to the caller (its frames, pad flags, and the future
