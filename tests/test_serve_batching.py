@@ -12,7 +12,8 @@ What is bitwise and what is not (fp32, CPU, MKL; docs/serving.md "Batching"):
   the state projection, the timestep embedding), and unequal prompts are padded to the longest. With the
   2-D projections computed row by row (``rowwise_linear``) and prompts of one length, bitwise;
 - no leakage, bitwise with the real kernels: a robot's chunk does not change by one bit when the other
-  robots of its batch send other frames, states, histories or noise.
+  robots of its batch send other frames, states, histories or noise;
+- bf16 (CPU): FAST bitwise, flow / DiT within 1e-2 (measured 5.3e-3 / 1.6e-3).
 """
 
 from __future__ import annotations
@@ -142,6 +143,20 @@ def test_flow_and_dit_batched_chunks_are_bitwise_with_one_gemm_kernel_and_one_pr
 def test_flow_and_dit_batched_chunks_with_the_real_kernels_and_mixed_prompts(mode, head, fast_dir):
     rows = fleet(make_policy(mode, head, fast_dir))
     assert max_diff(rows) <= 1e-6  # measured: 2.4e-7 (a few ulps of O(1) actions), see the module doc
+
+
+@pytest.mark.parametrize("head", ["flow", "dit", "fast"])
+def test_bf16_batched_chunks_within_the_documented_tolerance(head, fast_dir):
+    """bf16 weights and activations (CPU): FAST bitwise; flow / DiT within 1e-2 of O(1) actions (measured on
+    this CPU: 5.3e-3 flow, 1.6e-3 DiT over contextvla / mem / full; bf16's spacing at 2.0 is 1.6e-2)."""
+    policy = make_policy("contextvla", head, fast_dir)
+    policy.backbone.to(torch.bfloat16)
+    policy.head.to(torch.bfloat16)
+    rows = fleet(policy, steps=4)
+    if head == "fast":
+        assert_bitwise(rows)
+    else:
+        assert max_diff(rows) <= 1e-2
 
 
 @pytest.mark.parametrize("history,use_cache", [("client", True), ("server", False)])
