@@ -14,11 +14,12 @@ pytestmark = [pytest.mark.timeout(400),
               pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")]
 
 
-def test_short_soak_keeps_every_reply_and_no_resource(tmp_path):
+@pytest.mark.parametrize("batch_window_ms", [None, 5.0], ids=["one-by-one", "batching"])
+def test_short_soak_keeps_every_reply_and_no_resource(tmp_path, batch_window_ms):
     from contextvla.bench import soak
 
     r = soak.run_soak(minutes=0.5, clients=8, infer_every=5, disconnect_every_s=8.0, malformed_every_s=4.0,
-                      warmup_s=3.0, in_process=True, seed=1)
+                      warmup_s=3.0, in_process=True, seed=1, batch_window_ms=batch_window_ms)
     out, png = soak.write_outputs(r, tmp_path / "soak.json")
     assert png is not None and png.stat().st_size > 0
     t = r["totals"]

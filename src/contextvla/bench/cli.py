@@ -142,6 +142,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     so.add_argument("--seed", type=int, default=0)
     so.add_argument("--in-process", action="store_true",
                     help="serve from a thread of this process (no start-up; resources then include the clients')")
+    so.add_argument("--batch-window-ms", type=float, default=None,
+                    help="serve with the batching scheduler (serve --batch-window-ms); default off")
     so.add_argument("--out", default="outputs/bench/soak.json", help="JSON output (PNG next to it)")
     fe = sub.add_parser("fleet", help="N robots streaming to one server at a fixed rate, batching off and on: "
                                       "calls/s, p50 / p99 latency, the largest N meeting the rate (JSON + PNG)",
@@ -303,7 +305,8 @@ def _soak(args: argparse.Namespace) -> int:
                            infer_every=args.infer_every, disconnect_every_s=args.disconnect_every,
                            malformed_every_s=args.malformed_every, preset=args.preset, checkpoint=args.checkpoint,
                            workers=args.workers, threads=args.threads, reply_timeout_s=args.reply_timeout,
-                           window_s=args.window, seed=args.seed, in_process=args.in_process)
+                           window_s=args.window, seed=args.seed, in_process=args.in_process,
+                           batch_window_ms=args.batch_window_ms)
     print(soak.format_summary(result))
     out, png = soak.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))

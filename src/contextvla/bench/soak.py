@@ -115,7 +115,8 @@ class InProcessServer:
     """The same server in a thread of this process (the test's short version: no interpreter start-up).
     Resources are then this whole process's, clients included; after they disconnect both must be gone."""
 
-    def __init__(self, preset: str, checkpoint: str | None, workers: int, threads: int):
+    def __init__(self, preset: str, checkpoint: str | None, workers: int, threads: int,
+                 batch_window_ms: float | None = None):
         import torch
 
         from ..config import ContextVLAConfig
@@ -130,7 +131,8 @@ class InProcessServer:
             cfg = ContextVLAConfig.from_preset(preset, normalization={"observation.state": "identity",
                                                                       "action": "identity"})
             policy = ContextVLAPolicy(cfg, load_backbone_weights=False)
-        self.server = PolicyServer(policy, port=0, workers=workers, seed=0, max_connections=None)
+        self.server = PolicyServer(policy, port=0, workers=workers, seed=0, max_connections=None,
+                                   batch_window_ms=batch_window_ms)
         self.server.warmup()
         self.server.start()
         self.cmd = ["in-process PolicyServer"]
@@ -325,18 +327,20 @@ def run_soak(*, minutes: float = 10.0, clients: int = 8, hz_min: float = 10.0, h
              infer_every: int = 5, disconnect_every_s: float = 30.0, malformed_every_s: float = 10.0,
              preset: str = "tiny", checkpoint: str | None = None, workers: int = 4, threads: int = 1,
              reply_timeout_s: float = 30.0, warmup_s: float = 5.0, window_s: float | None = None,
-             settle_s: float = 20.0, seed: int = 0, in_process: bool = False) -> dict[str, Any]:
+             settle_s: float = 20.0, seed: int = 0, in_process: bool = False,
+             batch_window_ms: float | None = None) -> dict[str, Any]:
     """The benchmark (see the module doc); ``in_process``: serve from a thread of this process."""
     p = dict(minutes=minutes, clients=clients, hz_min=hz_min, hz_max=hz_max, infer_every=max(1, int(infer_every)),
              disconnect_every_s=disconnect_every_s, malformed_every_s=malformed_every_s, preset=preset,
              checkpoint=checkpoint, workers=workers, threads=threads, reply_timeout_s=reply_timeout_s,
-             warmup_s=warmup_s, seed=seed, in_process=in_process)
+             warmup_s=warmup_s, seed=seed, in_process=in_process, batch_window_ms=batch_window_ms)
     window_s = window_s or max(5.0, minutes * 60 / 40)
     src = ["--checkpoint", checkpoint] if checkpoint else ["--preset", preset]
     phases = {"start": time.time()}
-    server = InProcessServer(preset, checkpoint, workers, threads) if in_process else ServerProcess(
+    batching = [] if batch_window_ms is None else ["--batch-window-ms", str(batch_window_ms)]
+    server = InProcessServer(preset, checkpoint, workers, threads, batch_window_ms) if in_process else ServerProcess(
         [*src, "--workers", str(workers), "--threads", str(threads), "--seed", "0", "--max-connections",
-         str(4 * clients)])
+         str(4 * clients), *batching])
     samples: list[dict[str, float]] = []
     try:
         # warm-up: every client connected and streaming (the inference threads start), then all gone

@@ -100,6 +100,7 @@ class BatchScheduler:
     def submit(self, request: Request) -> Future:
         if self._thread is None:
             raise RuntimeError("the batching scheduler is not running")
+        request.future.set_running_or_notify_cancel()  # a waiter that goes away cannot cancel it under the cycle
         self._queue.put(request)
         return request.future
 

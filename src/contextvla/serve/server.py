@@ -66,11 +66,9 @@ k-th draw of ``torch.randn((1, action_horizon, max_action_dim), generator=g)``, 
 seed an episode is reproducible (``Session.sample_noise``).
 
 Inference runs in a thread pool (``workers`` threads) so the event loop keeps serving other
-connections, handshakes and ``/healthz`` while a slow client's chunk is computed. With
-``batch_window_ms`` set (``contextvla serve --batch-window-ms 5``), the calls of several
-connections that arrive within that window run as ONE forward instead, each robot with its own
-history, cache, noise and RTC inputs (``serve/batching.py``; off by default); the reply's
-``server_timing`` then also has ``batch_wait_ms`` and ``batch_rows``. Binds
+connections, handshakes and ``/healthz`` while a slow client's chunk is computed; with
+``batch_window_ms`` (off by default) the calls arriving within that window run as ONE forward,
+each robot with its own history, cache, noise and RTC inputs (``serve/batching.py``). Binds
 127.0.0.1 unless told otherwise. ``stop()`` / SIGINT / SIGTERM: stop accepting, close open
 connections with code 1001 (going away), let running inferences finish, then return.
 """
@@ -80,7 +78,6 @@ from __future__ import annotations
 import asyncio
 import hmac
 import http
-import ipaddress
 import json
 import logging
 import threading
@@ -97,7 +94,7 @@ from . import rtc as rtc_field
 from .batching import BatchScheduler, InternalError, Request
 from .mapping import CONTROL_KEYS, ObservationError, ObservationMapping, convert_observation, flatten
 from .session import Session, _streaming_class
-from .wire import packb, unpackb
+from .wire import is_loopback, packb, request_id_of, unpackb
 
 __all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "PolicyServer", "Session"]
 
@@ -110,30 +107,17 @@ DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
 # the server
 # ----------------------------------------------------------------------------------------------
 @dataclass
+class _Later:
+    """A message handed to the batching scheduler: ``finish()`` builds its reply once ``future`` is done."""
+
+    future: Any
+    finish: Any
+
+
+@dataclass
 class _Conn:
     session: Session
     prev_total_ms: float | None = None
-
-
-def _request_id_of(message: bytes) -> Any:
-    """The ``request_id`` of a msgpack map whose arrays did not decode (None when there is none)."""
-    try:
-        import msgpack
-
-        obj = msgpack.unpackb(message, raw=False, strict_map_key=False)
-    except Exception:
-        return None
-    rid = obj.get("request_id") if isinstance(obj, dict) else None
-    return rid if isinstance(rid, (str, int)) else None
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class PolicyServer:
@@ -187,7 +171,7 @@ class PolicyServer:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
-        if not _is_loopback(host) and not self.api_key:
+        if not is_loopback(host) and not self.api_key:
             logger.warning("serving on %s without an API key: anyone who can reach this address can drive the robot",
                            host)
 
@@ -307,7 +291,7 @@ class PolicyServer:
             try:
                 obs = unpackb(message)
             except ObservationError:
-                request_id = _request_id_of(message)  # name the request in the error when it is readable at all
+                request_id = request_id_of(message)  # name the request in the error when it is readable at all
                 raise
             except Exception as e:
                 raise ObservationError(f"message is not valid msgpack ({type(e).__name__}: {e})") from None
@@ -325,15 +309,18 @@ class PolicyServer:
             infer = bool(obs.get("infer", True))
             data_keys = [k for k in obs if k not in CONTROL_KEYS]
             if reset and not data_keys:  # a bare reset
-                if self._scheduler is not None:  # the session's state lives on the scheduler's thread
-                    self._scheduler.submit(Request(session, None, reset=True)).result()
-                else:
-                    session.reset()
-                timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
                 reply = {"actions": None, "reset": True, "frames_seen": 0, "server_timing": timing}
                 if request_id is not None:
                     reply["request_id"] = request_id
-                return packb(reply)
+
+                def bare_reset() -> bytes:
+                    timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+                    return packb(reply)
+
+                if self._scheduler is not None:  # the session's state lives on the scheduler's thread
+                    return _Later(self._scheduler.submit(Request(session, None, reset=True)), bare_reset)
+                session.reset()
+                return bare_reset()
             frame_index = obs.get("frame_index")
             if frame_index is not None and not isinstance(frame_index, (int, np.integer)):
                 raise ObservationError(f"frame_index: expected an int, got {frame_index!r}")
@@ -342,50 +329,63 @@ class PolicyServer:
                                         state_dim=self.config.state_dim, frames=frames)
             rtc = rtc_field.parse_rtc(rtc_raw, self.policy) if (rtc_raw is not None and infer) else None
             t_infer = time.perf_counter()
+            reply_args = (session, request_id, rtc, reset, timing, t_recv, t_infer)
             if self._scheduler is not None:  # reset, frame_index check and the call on the scheduler's thread
-                try:
-                    result = self._scheduler.submit(Request(session, batch, infer=infer, rtc=rtc, reset=reset,
-                                                            frame_index=frame_index)).result()
-                except InternalError as e:  # the scheduler has reset the episode
-                    msg = f"internal error: {e} (this connection's episode was reset)"
-                    timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-                    return self._error_reply(msg, type(e.error).__name__, timing, request_id)
-                actions, warning = result.actions, result.warning
-                timing.update(result.timing)
-            else:
-                if reset:
-                    session.reset()
-                warning = session.check_frame_index(frame_index)
-                try:
-                    actions = session.step(batch, infer=infer, rtc=rtc)
-                except Exception as e:
-                    logger.exception("inference failed; resetting this connection's episode")
-                    session.reset()
-                    msg = f"internal error: {type(e).__name__}: {e} (this connection's episode was reset)"
-                    timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-                    return self._error_reply(msg, type(e).__name__, timing, request_id)
-            timing["infer_ms"] = (time.perf_counter() - t_infer) * 1e3
-            if actions is not None:
-                timing.update(session.timings)
-            reply: dict[str, Any] = {"actions": actions, "frames_seen": session.frames_seen}
-            if request_id is not None:
-                reply["request_id"] = request_id
-            if rtc is not None:
-                reply["rtc"] = {"inference_delay": rtc.inference_delay,
-                                "left_over_steps": int(np.asarray(rtc.prev_chunk_left_over).shape[-2])}
+                fut = self._scheduler.submit(Request(session, batch, infer=infer, rtc=rtc, reset=reset,
+                                                     frame_index=frame_index))
+                return _Later(fut, lambda: self._batched_reply(fut, *reply_args))  # awaited by the event loop
             if reset:
-                reply["reset"] = True
-            if warning:
-                if not session.warned:  # once per episode in the log; every time in the reply
-                    logger.warning("%s", warning)
-                    session.warned = True
-                reply["warning"] = warning
-            timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
-            reply["server_timing"] = timing
-            return packb(reply)
+                session.reset()
+            warning = session.check_frame_index(frame_index)
+            try:
+                actions = session.step(batch, infer=infer, rtc=rtc)
+            except Exception as e:
+                logger.exception("inference failed; resetting this connection's episode")
+                session.reset()
+                msg = f"internal error: {type(e).__name__}: {e} (this connection's episode was reset)"
+                timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+                return self._error_reply(msg, type(e).__name__, timing, request_id)
+            return self._reply(actions, warning, *reply_args)
         except ObservationError as e:
             timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
             return self._error_reply(f"invalid observation: {e}", "ObservationError", timing, request_id)
+
+    def _batched_reply(self, fut, session: Session, request_id: Any, rtc: Any, reset: bool, timing: dict[str, Any],
+                       t_recv: float, t_infer: float) -> bytes | str:
+        """The reply to a message the scheduler has computed (``fut`` is done)."""
+        try:
+            result = fut.result()
+        except InternalError as e:  # the scheduler has reset the episode
+            timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+            return self._error_reply(f"internal error: {e} (this connection's episode was reset)",
+                                     type(e.error).__name__, timing, request_id)
+        except ObservationError as e:
+            timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+            return self._error_reply(f"invalid observation: {e}", "ObservationError", timing, request_id)
+        timing.update(result.timing)
+        return self._reply(result.actions, result.warning, session, request_id, rtc, reset, timing, t_recv, t_infer)
+
+    def _reply(self, actions: Any, warning: str | None, session: Session, request_id: Any, rtc: Any, reset: bool,
+               timing: dict[str, Any], t_recv: float, t_infer: float) -> bytes:
+        timing["infer_ms"] = (time.perf_counter() - t_infer) * 1e3
+        if actions is not None:
+            timing.update(session.timings)
+        reply: dict[str, Any] = {"actions": actions, "frames_seen": session.frames_seen}
+        if request_id is not None:
+            reply["request_id"] = request_id
+        if rtc is not None:
+            reply["rtc"] = {"inference_delay": rtc.inference_delay,
+                            "left_over_steps": int(np.asarray(rtc.prev_chunk_left_over).shape[-2])}
+        if reset:
+            reply["reset"] = True
+        if warning:
+            if not session.warned:  # once per episode in the log; every time in the reply
+                logger.warning("%s", warning)
+                session.warned = True
+            reply["warning"] = warning
+        timing["total_ms"] = (time.perf_counter() - t_recv) * 1e3
+        reply["server_timing"] = timing
+        return packb(reply)
 
     async def _handler(self, ws) -> None:
         peer = getattr(ws, "remote_address", None)
@@ -399,6 +399,9 @@ class PolicyServer:
             async for message in ws:
                 t_recv = time.perf_counter()
                 reply = await loop.run_in_executor(self._executor, self._handle, conn, message, t_recv)
+                if isinstance(reply, _Later):  # batching: wait for the scheduler without holding a thread
+                    await asyncio.wrap_future(reply.future)
+                    reply = reply.finish()
                 await ws.send(reply)
                 conn.prev_total_ms = (time.perf_counter() - t_recv) * 1e3
         except Exception as e:  # ConnectionClosed (incl. 1009 message too big) and anything unexpected
@@ -427,8 +430,7 @@ class PolicyServer:
         self._loop = asyncio.get_running_loop()
         self._stop = stop or asyncio.Event()
         workers = self.workers
-        if self.batching:  # worker threads only decode and wait for the scheduler: one per connection
-            workers = max(workers, self.max_connections or 64)
+        if self.batching:  # worker threads only decode; the calls run on the scheduler's thread
             self._scheduler = BatchScheduler(window_ms=self.batch_window_ms, max_batch=self.max_batch,
                                              expected=lambda: len(self._connections)).start()
         self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="contextvla-infer")

@@ -9,6 +9,7 @@ and a decoded array whose byte count does not match its shape and dtype raises
 
 from __future__ import annotations
 
+import ipaddress
 from typing import Any
 
 import msgpack
@@ -64,3 +65,22 @@ def packb(obj: Any) -> bytes:
 
 def unpackb(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_unpack_hook, raw=False, strict_map_key=False)
+
+
+def request_id_of(message: bytes) -> Any:
+    """The ``request_id`` of a msgpack map whose arrays did not decode (None when there is none)."""
+    try:
+        obj = msgpack.unpackb(message, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    rid = obj.get("request_id") if isinstance(obj, dict) else None
+    return rid if isinstance(rid, (str, int)) else None
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
