@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The GPU check: pi0 latency, fine-tuning step time / memory per regime, 200 demo training steps.
+# The GPU check: pi0 latency, fine-tuning step time / memory per regime, 200 demo training steps, FSDP,
+# the fleet benchmark (1-16 robots against one server, batching off / on).
 #
 #   scripts/gpu_check.sh OUT_DIR           on one CUDA GPU (budget: under 9 minutes on one H100)
 #   scripts/gpu_check.sh --dry OUT_DIR     the same calls at tiny dimensions on the CPU (seconds; tests/test_gpu_check.py)
