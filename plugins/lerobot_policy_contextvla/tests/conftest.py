@@ -23,6 +23,11 @@ from lerobot.utils.import_utils import register_third_party_plugins  # noqa: E40
 register_third_party_plugins()  # as every LeRobot command does: imports lerobot_policy_contextvla
 
 
+def pytest_configure(config):
+    # the plugin's pyproject.toml is this suite's rootdir config, so the main suite's markers are not seen here
+    config.addinivalue_line("markers", "slow: runs LeRobot's commands (minutes); still run by make test-lerobot")
+
+
 def generate(out: Path, task: str = "pick-place", episodes: int = 4, image_size: int = 32) -> Path:
     cmd = [sys.executable, "-m", "contextvla", "generate", "--task", task, "--episodes", str(episodes), "--out",
            str(out), "--workers", "1", "--image-size", str(image_size), "--no-progress"]
