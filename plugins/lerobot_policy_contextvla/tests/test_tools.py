@@ -21,9 +21,10 @@ TASK = "pick up the cube from the red plate and place it on the blue plate"
 ENV = {**os.environ, **SIM_ENV, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src")}
 
 
-def run(cmd: list[str], timeout: int = 900) -> subprocess.CompletedProcess:
-    done = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout)
-    assert done.returncode == 0, f"{' '.join(map(str, cmd))}\n{done.stdout[-3000:]}\n{done.stderr[-5000:]}"
+def run(cmd: list[str], timeout: int = 900, ok: bool = True, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    done = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout, cwd=cwd)
+    if ok:
+        assert done.returncode == 0, f"{' '.join(map(str, cmd))}\n{done.stdout[-3000:]}\n{done.stderr[-5000:]}"
     return done
 
 
@@ -79,6 +80,48 @@ def test_contextvla_train_checkpoint_runs_in_lerobot_rollout(dataset_dir, tmp_pa
          f"--robot.log_path={log}", f"--task={TASK}", "--fps=20", "--duration=6"])
     done = [json.loads(line) for line in log.read_text().splitlines()]
     assert done and all(e["steps"] == 8 and e["task"] == "pick-place" for e in done)
+
+
+@pytest.mark.slow
+def test_lerobot_rollout_records_the_lerobot_train_checkpoint_as_a_dataset(trained, tmp_path):
+    """The README's deployment: lerobot-rollout (episodic: LeRobot's recording loop) drives the
+    lerobot-train checkpoint on the stand-in robot and writes a LeRobot v3 dataset of its episodes."""
+    from lerobot.datasets import LeRobotDataset
+
+    root = tmp_path / "rollouts"
+    run([BIN / "lerobot-rollout", "--strategy.type=episodic", "--strategy.reset_to_initial_position=false",
+         f"--policy.path={trained}", "--robot.type=contextvla_sim", "--robot.image_size=32",
+         "--dataset.repo_id=local/rollout_test", f"--dataset.root={root}", "--dataset.num_episodes=2",
+         "--dataset.episode_time_s=1", "--dataset.reset_time_s=0", "--dataset.fps=20", "--fps=20",
+         f"--dataset.single_task={TASK}", "--dataset.push_to_hub=false", "--dataset.video=false"], cwd=tmp_path)
+    ds = LeRobotDataset("local/rollout_test", root=root)  # LeRobot stamps the repo id; the root is as given
+    assert ds.meta.total_episodes == 2 and ds.num_frames >= 2 * 5
+    assert tuple(ds.meta.features["action"]["shape"]) == (4,)
+    assert {"observation.images.front", "observation.images.wrist", "observation.state"} <= set(ds.meta.features)
+    assert ds[0]["task"] == TASK
+
+
+@pytest.mark.slow
+def test_lerobot_rollout_with_a_missing_camera_gets_contextvlas_error(trained, tmp_path):
+    """A robot without the policy's wrist camera: lerobot-rollout stops with contextvla's own message
+    (the one contextvla's policy gives for the same observation) and LeRobot's fix (--rename_map)."""
+    import torch
+
+    from contextvla import ContextVLAPolicy as CorePolicy
+    from lerobot_policy_contextvla.convert import to_contextvla
+
+    to_contextvla(trained, tmp_path / "cv")
+    core = CorePolicy.from_pretrained(tmp_path / "cv").eval()
+    obs = {"observation.images.front": torch.zeros(1, 3, 32, 32), "observation.state": torch.zeros(1, 4),
+           "task": [TASK]}
+    with pytest.raises(ValueError) as ours:
+        core.select_action(obs)
+    done = run([BIN / "lerobot-rollout", "--strategy.type=base", f"--policy.path={trained}",
+                "--robot.type=contextvla_sim", "--robot.image_size=32", "--robot.camera_names=[front]",
+                f"--task={TASK}", "--fps=20", "--duration=3"], ok=False)
+    assert done.returncode != 0
+    assert f"ValueError: {ours.value}" in done.stderr, done.stderr[-3000:]
+    assert "--rename_map=" in done.stderr.splitlines()[-1]
 
 
 def stop(proc: subprocess.Popen | None) -> str:
