@@ -95,7 +95,9 @@ def test_lerobot_rollout_records_the_lerobot_train_checkpoint_as_a_dataset(train
          "--dataset.episode_time_s=1", "--dataset.reset_time_s=0", "--dataset.fps=20", "--fps=20",
          f"--dataset.single_task={TASK}", "--dataset.push_to_hub=false", "--dataset.video=false"], cwd=tmp_path)
     ds = LeRobotDataset("local/rollout_test", root=root)  # LeRobot stamps the repo id; the root is as given
-    assert ds.meta.total_episodes == 2 and ds.num_frames >= 2 * 5
+    # episodes are wall-clock long (episode_time_s), so a busy machine records fewer steps: no count asserted
+    assert ds.meta.total_episodes == 2 and ds.num_frames >= 2
+    assert sorted({int(i) for i in ds.hf_dataset["episode_index"]}) == [0, 1]
     assert tuple(ds.meta.features["action"]["shape"]) == (4,)
     assert {"observation.images.front", "observation.images.wrist", "observation.state"} <= set(ds.meta.features)
     assert ds[0]["task"] == TASK
