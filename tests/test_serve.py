@@ -482,3 +482,12 @@ def test_rtc_field_runs_real_time_chunking_and_old_clients_are_unaffected(policy
             r = old.infer(openpi_obs(f))
             np.testing.assert_allclose(r["actions"], plain[i], atol=1e-5, rtol=0)
             assert "rtc" not in r
+
+
+def test_the_worker_pool_is_started_whole_so_the_thread_count_stays_flat(policy):
+    """All --workers threads exist once the server is up (a pool that grew under load looked like a leak)."""
+    import threading
+
+    with serving(policy, workers=3):
+        names = [t.name for t in threading.enumerate() if t.name.startswith("contextvla-infer")]
+        assert len(names) == 3, names

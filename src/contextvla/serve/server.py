@@ -120,6 +120,13 @@ class _Conn:
     prev_total_ms: float | None = None
 
 
+def _start_every_thread(executor: ThreadPoolExecutor, workers: int) -> None:
+    """Start all ``workers`` threads of ``executor`` now (it would otherwise add them one by one under load)."""
+    barrier = threading.Barrier(workers)
+    for f in [executor.submit(barrier.wait, 10.0) for _ in range(workers)]:
+        f.result()
+
+
 class PolicyServer:
     """Serve a ``ContextVLAPolicy`` over websockets with the openpi protocol (see the module doc).
 
@@ -434,6 +441,7 @@ class PolicyServer:
             self._scheduler = BatchScheduler(window_ms=self.batch_window_ms, max_batch=self.max_batch,
                                              expected=lambda: len(self._connections)).start()
         self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="contextvla-infer")
+        _start_every_thread(self._executor, workers)  # a fixed pool from the start: the thread count stays flat
         try:
             async with serve(self._handler, self.host, self._port, process_request=self._process_request,
                              max_size=self.max_message_bytes, compression=None) as server:
