@@ -28,8 +28,8 @@ __all__ = [
 _LAZY = {
     "ConfigError": ".config", "TrainConfig": ".config", "load_config": ".config",
     "TRAIN_PRESETS": ".presets",
-    "TrainError": ".setup", "NonFiniteLossError": ".setup", "DataLoadError": ".setup",
-    "CheckpointWriteError": ".setup",
+    "TrainError": ".errors", "NonFiniteLossError": ".errors", "DataLoadError": ".errors",
+    "CheckpointWriteError": ".errors",
     "Trainer": ".loop", "TrainResult": ".loop", "train": ".loop",
     "loader_vs_step": ".bench",
 }

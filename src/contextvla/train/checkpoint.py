@@ -304,7 +304,7 @@ def save_checkpoint(run_dir: Path, step: int, *, policy: Any, rank: int, is_main
     ``any_failed(flag)``: True when ``flag`` is True on any rank (a collective; default: this
     process's flag). A write error on any rank removes the temporary directory and raises
     :class:`~.setup.CheckpointWriteError` on every rank; nothing else is touched."""
-    from .setup import CheckpointWriteError
+    from .errors import CheckpointWriteError
 
     any_failed = any_failed or (lambda flag: flag)
     root = Path(run_dir) / CHECKPOINTS_DIR

@@ -55,7 +55,7 @@ def _config(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from .config import ConfigError
-    from .setup import CheckpointWriteError, DataLoadError, NonFiniteLossError, TrainError
+    from .errors import CheckpointWriteError, DataLoadError, NonFiniteLossError, TrainError
 
     if isinstance(args.resume, str) and "=" in args.resume and not Path(args.resume).exists():
         # `--resume steps=30`: argparse took the first override for --resume's optional PATH

@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .setup import DataLoadError, NonFiniteLossError, TrainError
+from .errors import DataLoadError, NonFiniteLossError, TrainError
 
 NONFINITE_NAME = "nonfinite_batches.json"
 
