@@ -12,7 +12,7 @@ policy:
   action_horizon: 10
   n_action_steps: 5
   num_frames: 8
-  fast_tokenizer: runs/fast_tokenizer_libero
+  fast: {tokenizer: runs/fast_tokenizer_libero}
   backbone: {pretrained: google/paligemma-3b-pt-224}
   conventions: {fps: 10}
 output_dir: runs/pi0_fast_libero

@@ -44,7 +44,7 @@ def test_truncated_frozen_backbone_and_shapes():
     assert full.config.past_layers == 3 and len(full.encode(full.prepare_observation(random_batch(cfg))).kv) == 3
     with pytest.raises(ValueError, match=r"compress_layer=3 must be in \[1, 2\]"):
         make(compress_layer=3)
-    with pytest.raises(ValueError, match="dit_backbone_layers=5"):
+    with pytest.raises(ValueError, match=r"dit\.backbone_layers=5 must be in \[1, 4\]"):
         make(dit_backbone_layers=5)
 
 
@@ -118,7 +118,7 @@ def test_groot_flow_convention():
         return (target - x) / (1.0 - t)[:, None, None]
 
     torch.testing.assert_close(head.integrate(true_velocity, noise, steps=4), target, atol=1e-5, rtol=1e-5)
-    assert policy.config.dit_num_inference_steps == 4
+    assert policy.config.dit.num_inference_steps == 4
     # the loss regresses onto actions - noise along x_t = (1 - t) noise + t actions
     prefix, state = prefix_of(policy, random_batch(policy.config))
     t = torch.tensor([0.1, 0.7])
@@ -148,5 +148,5 @@ def test_embodiment_selects_encoders():
     assert torch.equal(a[0], b[0]) and not torch.allclose(a[1], b[1])
     loss, _ = policy({**batch, "embodiment_id": torch.tensor([1, 1])})
     assert torch.isfinite(loss)
-    with pytest.raises(ValueError, match=r"embodiment_id \[0, 2\] outside \[0, dit_num_embodiments=2\)"):
+    with pytest.raises(ValueError, match=r"embodiment_id \[0, 2\] outside \[0, dit\.num_embodiments=2\)"):
         policy.predict_action_chunk({**batch, "embodiment_id": torch.tensor([0, 2])}, noise=noise)

@@ -194,7 +194,7 @@ def test_save_load_round_trip_is_exact(tmp_path, fast_dir, head):
     assert names == {"config.json", "model.safetensors", "stats.json"} | ({TOKENIZER_DIR} if head == "fast" else set())
     loaded = ContextVLAPolicy.from_pretrained(tmp_path / "ckpt").eval()
     if head == "fast":  # the checkpoint carries its own tokenizer copy
-        assert loaded.config.fast_tokenizer == str(tmp_path / "ckpt" / TOKENIZER_DIR)
+        assert loaded.config.fast.tokenizer == str(tmp_path / "ckpt" / TOKENIZER_DIR)
         assert loaded.head.fast.config() == policy.head.fast.config()
         assert loaded.config.replace(fast_tokenizer=fast_dir) == cfg
         assert loaded.head.last_decode is None

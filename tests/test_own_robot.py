@@ -118,7 +118,7 @@ def test_train_presets_leave_the_dataset_features_to_the_dataset():
     """A train preset's `policy` entries count as the user's (they are merged into `policy`), so no preset
     may set a feature field: those come from the policy preset (a default) or from the dataset."""
     from contextvla.data.features import FEATURE_FIELDS
-    from contextvla.train.presets import TRAIN_PRESETS, preset_overrides
+    from contextvla.presets import TRAIN_PRESETS, preset_overrides
 
     for name in TRAIN_PRESETS:
         assert not set(preset_overrides(name).get("policy", {})) & set(FEATURE_FIELDS), name

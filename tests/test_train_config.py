@@ -11,7 +11,7 @@ from contextvla.train.config import (
     parse_override,
 )
 from contextvla.train.data import ShardedBatchSampler
-from contextvla.train.presets import TRAIN_PRESETS
+from contextvla.presets import TRAIN_PRESETS
 from contextvla.train.setup import lr_factor
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""Typed configuration for ContextVLA policies (the named presets are ``presets.py``).
+"""Typed configuration for ContextVLA policies (the named presets are ``presets/policy.py``).
 
 Everything here is plain data: dataclasses that round-trip through JSON (``to_dict`` /
 ``from_dict``). Of the rest of the package this module reads only torch-free tables: the mode
@@ -16,14 +16,15 @@ from typing import Any
 
 from .backbones import BACKBONES, VISION_MEMORY
 from .heads import HEADS
+from .heads.configs import HEAD_CONFIGS, DiTConfig, FastConfig, nest_flat_keys
 from .modes import MODE_NAMES as MODES  # noqa: F401  (re-exported: the mode names)
 from .modes import MODES as MODE_TABLE
 from .modes import TO_N
 from .presets import PRESETS
+from .schema import ConfigError, build, merge
 
 NORM_MODES = ("mean_std", "quantile", "identity")
 NORM_STYLES = ("openpi", "lerobot")
-FAST_FALLBACKS = ("hold", "zeros", "raise")
 IMAGE_RESIZE = ("off", "pad")
 
 
@@ -160,24 +161,10 @@ class ContextVLAConfig:
     # --- decoder ----------------------------------------------------------------------------
     action_head: str = "flow"  # flow | fast | dit
     num_inference_steps: int = 10
-    # --- pi0-FAST head (action_head="fast"; see heads/fast.py) ------------------------------
-    fast_tokenizer: str | None = None  # directory of a fitted FAST tokenizer (`contextvla fit-fast`)
-    fast_max_decode_len: int = 256  # most tokens greedy decoding generates (FAST tokens + end marker)
-    fast_skip_tokens: int = 128  # FAST token t -> backbone id vocab_size - 1 - fast_skip_tokens - t
-    fast_decode_fallback: str = "hold"  # invalid decode -> "hold" | "zeros" | "raise" (flagged, never silent)
-    fast_constrained_decoding: bool = False  # mask greedy decoding to sequences that always decode
-    # --- GR00T-style DiT head (action_head="dit"; see heads/dit.py) -------------------------
-    dit_backbone_layers: int | None = None  # L: backbone blocks kept (None = all); GR00T N1.5 keeps 12
-    dit_freeze_backbone: bool = True  # GR00T N1.5 trains only the head
-    dit_hidden_size: int = 1536  # DiT width (GR00T: 32 heads x 48)
-    dit_num_layers: int = 16  # DiT blocks: even ones cross-attend to the VL features, odd ones self-attend
-    dit_num_heads: int = 32  # heads of the DiT and of the VL self-attention stack
-    dit_vl_self_attn_layers: int = 4  # self-attention blocks over the VL features before the DiT (0 = none)
-    dit_num_future_tokens: int = 32  # learned tokens between the state token and the action tokens
-    dit_num_embodiments: int = 1  # size of the per-embodiment state/action encoder bank
-    dit_embodiment_id: int = 0  # embodiment used when a batch carries no "embodiment_id"
-    dit_num_inference_steps: int = 4  # Euler steps from t=0 (noise) to t=1
-    dit_timestep_buckets: int = 1000  # t is discretized to int(t * buckets) for the DiT's conditioning
+    # --- the head-specific fields, one typed sub-config per head (heads/configs.py): validated for the
+    # head in use only; the flat keys of older configs (fast_tokenizer, dit_backbone_layers, ...) still load
+    fast: FastConfig = field(default_factory=FastConfig)  # action_head="fast" (heads/fast.py)
+    dit: DiTConfig = field(default_factory=DiTConfig)  # action_head="dit" (heads/dit.py)
     # --- language ---------------------------------------------------------------------------
     tokenizer: str = "bytes"  # "bytes" (built in, no download) or a HF tokenizer dir / hub id
     max_text_len: int = 48
@@ -198,9 +185,9 @@ class ContextVLAConfig:
     # ------------------------------------------------------------------------------------------
     @property
     def num_layers(self) -> int:
-        """Backbone blocks the policy runs: all of them, or the first ``dit_backbone_layers`` for the DiT head."""
-        if self.action_head == "dit" and self.dit_backbone_layers is not None:
-            return self.dit_backbone_layers
+        """Backbone blocks the policy runs: all of them, or the first ``dit.backbone_layers`` for the DiT head."""
+        if self.action_head == "dit" and self.dit.backbone_layers is not None:
+            return self.dit.backbone_layers
         return self.backbone.text.num_hidden_layers
 
     @property
@@ -313,92 +300,47 @@ class ContextVLAConfig:
                 f"would attend across frames (use 1..{layers}; the reference's 4 is for SigLIP's 27 layers)")
 
     def _validate_heads(self, bad) -> None:
-        """The pi0-FAST and DiT fields (checked whatever the head, so a saved config is always valid)."""
-        if self.fast_tokenizer is not None and not isinstance(self.fast_tokenizer, str):
-            bad(f"fast_tokenizer must be a directory path (str) or None, got {self.fast_tokenizer!r}")
-        if self.fast_max_decode_len < 1:
-            bad(f"fast_max_decode_len={self.fast_max_decode_len} must be >= 1")
-        if not 0 <= self.fast_skip_tokens < self.backbone.vocab_size:
-            bad(f"fast_skip_tokens={self.fast_skip_tokens} must be in [0, vocab_size={self.backbone.vocab_size})")
-        if self.fast_decode_fallback not in FAST_FALLBACKS:
-            bad(f"fast_decode_fallback={self.fast_decode_fallback!r} is not one of {FAST_FALLBACKS}")
-        n_blocks = self.backbone.text.num_hidden_layers
-        if self.dit_backbone_layers is not None and not 1 <= self.dit_backbone_layers <= n_blocks:
-            bad(f"dit_backbone_layers={self.dit_backbone_layers} must be in [1, {n_blocks}] (or None for all)")
-        for name in ("dit_hidden_size", "dit_num_layers", "dit_num_heads", "dit_num_embodiments",
-                     "dit_num_inference_steps", "dit_timestep_buckets"):
-            if getattr(self, name) < 1:
-                bad(f"{name}={getattr(self, name)} must be >= 1")
-        if self.dit_vl_self_attn_layers < 0 or self.dit_num_future_tokens < 0:
-            bad("dit_vl_self_attn_layers and dit_num_future_tokens must be >= 0")
-        if self.dit_hidden_size % self.dit_num_heads:
-            bad(f"dit_hidden_size={self.dit_hidden_size} is not a multiple of dit_num_heads={self.dit_num_heads}")
-        if self.action_head == "dit" and self.dit_vl_self_attn_layers and self.backbone.text.hidden_size % self.dit_num_heads:
-            bad(f"the VL self-attention runs at the backbone width {self.backbone.text.hidden_size}, which is not a "
-                f"multiple of dit_num_heads={self.dit_num_heads}")
-        if not 0 <= self.dit_embodiment_id < self.dit_num_embodiments:
-            bad(f"dit_embodiment_id={self.dit_embodiment_id} must be in [0, dit_num_embodiments={self.dit_num_embodiments})")
+        """The sub-config of the head in use (``heads/configs.py``); the other heads' fields are not checked."""
+        head = HEAD_CONFIGS.get(self.action_head)
+        if head is None:
+            return
+        sub = getattr(self, self.action_head)
+        if not isinstance(sub, head):
+            bad(f"{self.action_head} must be a {head.__name__}, got {sub!r}")
+        for problem in sub.problems(self):
+            bad(problem)
 
     # ------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ContextVLAConfig":
-        return _from_dict(cls, d)
+    def from_dict(cls, d: dict[str, Any]) -> ContextVLAConfig:
+        """The config a ``to_dict()`` (or a ``config.json``) describes; the flat head keys of older files
+        (``dit_hidden_size``) are read into their sub-config (``heads.configs.nest_flat_keys``)."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"ContextVLAConfig: expected a mapping, got {type(d).__name__}: {d!r}")
+        return build(cls, nest_flat_keys(d))
 
     def to_json(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "ContextVLAConfig":
+    def from_json(cls, path: str | Path) -> ContextVLAConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
-    def replace(self, **overrides: Any) -> "ContextVLAConfig":
+    def replace(self, **overrides: Any) -> ContextVLAConfig:
         """A copy with fields replaced; nested fields take dicts (``backbone={"pretrained": ...}``)."""
         d = self.to_dict()
-        _merge(d, overrides)
+        merge(d, nest_flat_keys(overrides), strict=True)
         return ContextVLAConfig.from_dict(d)
 
     @classmethod
-    def from_preset(cls, name: str, **overrides: Any) -> "ContextVLAConfig":
+    def from_preset(cls, name: str, **overrides: Any) -> ContextVLAConfig:
         if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}")
+            raise ConfigError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}")
         d = cls().to_dict()
-        _merge(d, PRESETS[name]())
+        merge(d, nest_flat_keys(PRESETS[name]()), strict=True)
         d["preset"] = name
-        _merge(d, overrides)
+        merge(d, nest_flat_keys(overrides), strict=True)
         return cls.from_dict(d)
-
-
-def _merge(d: dict[str, Any], overrides: dict[str, Any]) -> None:
-    for k, v in overrides.items():
-        if k not in d:
-            raise ValueError(f"unknown config field {k!r}; known: {sorted(d)}")
-        if isinstance(d[k], dict) and isinstance(v, dict) and k != "normalization":
-            _merge(d[k], v)
-        else:
-            d[k] = v
-
-
-def _from_dict(cls: type, d: dict[str, Any]) -> Any:
-    if not isinstance(d, dict):
-        raise ValueError(f"{cls.__name__}: expected a dict, got {type(d).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(d) - set(fields)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}")
-    kwargs = {}
-    for name, value in d.items():
-        sub = _NESTED.get((cls.__name__, name))
-        kwargs[name] = _from_dict(sub, value) if sub is not None and isinstance(value, dict) else value
-    return cls(**kwargs)
-
-
-_NESTED: dict[tuple[str, str], type] = {
-    ("ContextVLAConfig", "backbone"): BackboneConfig,
-    ("ContextVLAConfig", "expert"): GemmaConfig,
-    ("ContextVLAConfig", "conventions"): ConventionsConfig,
-    ("BackboneConfig", "vision"): VisionConfig,
-    ("BackboneConfig", "text"): GemmaConfig,
-}

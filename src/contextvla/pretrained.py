@@ -55,6 +55,7 @@ Picked up from the checkpoint directory when present (explicit overrides always 
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import math
@@ -69,6 +70,7 @@ from torch import nn
 from .config import ContextVLAConfig
 from .io_keys import ACTION_KEY as ACTION
 from .io_keys import STATE_KEY as STATE
+from .schema import merge
 from .pretrained_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
                               map_paligemma_key, map_pi0_key, paligemma_config_overrides, pi0_config_overrides,
                               reference_pi0_key, stats_dict)
@@ -307,10 +309,8 @@ def _fit_stats(stats: dict, dims: dict[str, int], report: LoadReport) -> dict:
 
 
 def _merge_dicts(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge_dicts(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "normalization" else v
-    return out
+    """``over`` merged into a copy of ``base`` by the one merge rule (``schema.merge``)."""
+    return merge(copy.deepcopy(base), over)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """A GR00T-N1.5-style action head: a DiT cross-attending to the VLM's features, trained by flow matching.
 
-Backbone: the policy's VLM truncated to its first L = ``dit_backbone_layers`` blocks (GR00T N1.5
-keeps 12 of Eagle's LLM layers) and frozen by default (``dit_freeze_backbone``). The truncation
+Backbone: the policy's VLM truncated to its first L = ``dit.backbone_layers`` blocks (GR00T N1.5
+keeps 12 of Eagle's LLM layers) and frozen by default (``dit.freeze_backbone``). The truncation
 is physical (``attach`` drops the later blocks from the backbone), so ``context.py`` and every
 other user of ``backbone.layers`` see exactly L blocks, and the config's ``num_layers`` (hence
 ``past_layers`` in ``full`` mode, and the bound on ``compress_layer``) is L: the context token is
@@ -9,23 +9,23 @@ still formed at block n < L.
 
 VL features: ``prefix.hidden`` (the final-normed output of block L-1 over [m?, current frame,
 text]; in ``full`` mode the past frames reach it through attention) with ``prefix.hidden_valid``.
-They go through a LayerNorm and ``dit_vl_self_attn_layers`` self-attention blocks (padded
+They go through a LayerNorm and ``dit.vl_self_attn_layers`` self-attention blocks (padded
 positions are never attended to), then the DiT.
 
-DiT (``dit_num_layers`` blocks, width ``dit_hidden_size``): each block is adaLN (LayerNorm whose
+DiT (``dit.num_layers`` blocks, width ``dit.hidden_size``): each block is adaLN (LayerNorm whose
 scale/shift come from the timestep embedding) -> attention -> residual, LayerNorm -> GELU MLP ->
 residual. Even blocks cross-attend to the VL features WITH the VL padding mask (the reference
 DiT ignores it, pitfall 9), odd blocks self-attend over the action-side sequence
-``[state token, dit_num_future_tokens learned tokens, H action tokens]``. Output: adaLN-modulated
+``[state token, dit.num_future_tokens learned tokens, H action tokens]``. Output: adaLN-modulated
 final norm -> linear -> per-embodiment action decoder, read at the H action tokens.
 
 Embodiments: state encoder, action encoder and action decoder are banks of per-embodiment
-linear layers (``dit_num_embodiments``); the batch key ``embodiment_id`` (B,) selects them
-(default ``dit_embodiment_id`` for every sample).
+linear layers (``dit.num_embodiments``); the batch key ``embodiment_id`` (B,) selects them
+(default ``dit.embodiment_id`` for every sample).
 
 Flow convention (GR00T, OPPOSITE to pi0/openpi, pitfall 1): t = 0 is noise, t = 1 the data;
 t = (0.999 - Beta(1.5, 1)) / 0.999, x_t = (1 - t) noise + t actions, target v = actions - noise;
-the DiT sees t discretized to ``int(t * dit_timestep_buckets)``. Sampling: ``dit_num_inference_steps``
+the DiT sees t discretized to ``int(t * dit.timestep_buckets)``. Sampling: ``dit.num_inference_steps``
 Euler steps x += v / steps at t = 0, 1/steps, ... from pure noise at t = 0.
 
 Real-time chunking (``predict(..., guide=...)``, ``heads/rtc.py``): GR00T's convention is the
@@ -165,17 +165,17 @@ class DiTHead(ActionHead):
 
     def __init__(self, cfg: ContextVLAConfig):
         super().__init__(cfg)
-        w, heads, cats = cfg.dit_hidden_size, cfg.dit_num_heads, cfg.dit_num_embodiments
+        w, heads, cats = cfg.dit.hidden_size, cfg.dit.num_heads, cfg.dit.num_embodiments
         vl = cfg.backbone.text.hidden_size
         self.vl_norm = nn.LayerNorm(vl)
-        self.vl_blocks = nn.ModuleList(SelfAttentionBlock(vl, heads) for _ in range(cfg.dit_vl_self_attn_layers))
+        self.vl_blocks = nn.ModuleList(SelfAttentionBlock(vl, heads) for _ in range(cfg.dit.vl_self_attn_layers))
         self.state_encoder = CategoryMLP(cats, cfg.max_state_dim, w, w)
         self.action_encoder = ActionEncoder(cats, cfg.max_action_dim, w)
         self.action_decoder = CategoryMLP(cats, w, w, cfg.max_action_dim)
-        self.future_tokens = nn.Parameter(torch.randn(cfg.dit_num_future_tokens, w) * 0.02)
+        self.future_tokens = nn.Parameter(torch.randn(cfg.dit.num_future_tokens, w) * 0.02)
         self.action_positions = nn.Parameter(torch.randn(cfg.action_horizon, w) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(TIME_FEATURES, w), nn.SiLU(), nn.Linear(w, w))
-        self.blocks = nn.ModuleList(DiTBlock(w, heads, vl if i % 2 == 0 else None) for i in range(cfg.dit_num_layers))
+        self.blocks = nn.ModuleList(DiTBlock(w, heads, vl if i % 2 == 0 else None) for i in range(cfg.dit.num_layers))
         self.out_norm = nn.LayerNorm(w, elementwise_affine=False)
         self.out_ada = nn.Linear(w, 2 * w)
         self.out_proj = nn.Linear(w, w)
@@ -184,19 +184,19 @@ class DiTHead(ActionHead):
     # policy hooks
     # ------------------------------------------------------------------------------------------
     def attach(self, backbone: nn.Module) -> None:
-        """Truncate the backbone to its first L blocks and freeze it (``dit_freeze_backbone``)."""
+        """Truncate the backbone to its first L blocks and freeze it (``dit.freeze_backbone``)."""
         keep = self.cfg.num_layers
         if len(backbone.layers) < keep:
-            raise ValueError(f"backbone has {len(backbone.layers)} blocks, dit_backbone_layers={keep}")
+            raise ValueError(f"backbone has {len(backbone.layers)} blocks, dit.backbone_layers={keep}")
         if len(backbone.layers) > keep:
             backbone.truncate(keep)
             if len(backbone.layers) != keep:
                 raise RuntimeError(f"could not truncate the backbone to {keep} blocks")
-        if self.cfg.dit_freeze_backbone:
+        if self.cfg.dit.freeze_backbone:
             backbone.requires_grad_(False)
             if not self.cfg.backbone.pretrained:
-                log.warning("dit_freeze_backbone=True with no pretrained backbone: the DiT head trains on the "
-                            "features of a randomly initialized VLM (set dit_freeze_backbone=False to train it)")
+                log.warning("dit.freeze_backbone=True with no pretrained backbone: the DiT head trains on the "
+                            "features of a randomly initialized VLM (set dit.freeze_backbone=False to train it)")
 
     def prompts(self, tasks: list[str], state: torch.Tensor) -> list[str]:
         """The instruction only; the state enters as the DiT's state token."""
@@ -204,14 +204,14 @@ class DiTHead(ActionHead):
 
     def _embodiment(self, embodiment_id, b: int, device: torch.device) -> torch.Tensor:
         if embodiment_id is None:
-            return torch.full((b,), self.cfg.dit_embodiment_id, dtype=torch.long, device=device)
+            return torch.full((b,), self.cfg.dit.embodiment_id, dtype=torch.long, device=device)
         e = torch.as_tensor(embodiment_id, device=device).long().reshape(-1)
         if e.numel() == 1:
             e = e.expand(b)
         if e.shape != (b,):
             raise ValueError(f"embodiment_id: expected shape ({b},), got {tuple(e.shape)}")
-        if bool(((e < 0) | (e >= self.cfg.dit_num_embodiments)).any()):
-            raise ValueError(f"embodiment_id {e.tolist()} outside [0, dit_num_embodiments={self.cfg.dit_num_embodiments})")
+        if bool(((e < 0) | (e >= self.cfg.dit.num_embodiments)).any()):
+            raise ValueError(f"embodiment_id {e.tolist()} outside [0, dit.num_embodiments={self.cfg.dit.num_embodiments})")
         return e
 
     # ------------------------------------------------------------------------------------------
@@ -230,7 +230,7 @@ class DiTHead(ActionHead):
         cat = self._embodiment(embodiment_id, b, x_t.device)
         vl_x, vl_valid = vl if vl is not None else self.vl_features(prefix)
         dtype = self.future_tokens.dtype
-        bucket = (t * self.cfg.dit_timestep_buckets).long()
+        bucket = (t * self.cfg.dit.timestep_buckets).long()
         temb = self.time_mlp(timestep_features(bucket, TIME_FEATURES).to(dtype))
         seq = torch.cat([
             self.state_encoder(state.to(dtype)[:, None], cat),
@@ -287,7 +287,7 @@ class DiTHead(ActionHead):
             noise = torch.randn(shape, device=state.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise: expected shape (B, H, max_action_dim) = {shape}, got {tuple(noise.shape)}")
-        steps = steps or self.cfg.dit_num_inference_steps
+        steps = steps or self.cfg.dit.num_inference_steps
         vl = self.vl_features(prefix)  # once for all steps
         if guide is None:
             return self.integrate(lambda x, t: self.velocity(backbone, prefix, state, x, t, embodiment_id, vl=vl),

@@ -10,8 +10,8 @@ Sequence (openpi's pi0-FAST layout)::
   ``linspace(-1, 1, 257)[:-1]`` on that range). The task is stripped, lower-cased and ``_`` -> space.
   ``tokenize_prompts`` adds the bos and the trailing newline.
 - FAST id mapping: FAST token ``t`` in ``[0, fast.vocab_size)`` is backbone id
-  ``vocab_size - 1 - fast_skip_tokens - t`` (counted down from the top of the vocabulary; openpi
-  uses ``fast_skip_tokens = 128`` to keep PaliGemma's last 128 ids). The head checks at build time
+  ``vocab_size - 1 - fast.skip_tokens - t`` (counted down from the top of the vocabulary; openpi
+  uses ``fast.skip_tokens = 128`` to keep PaliGemma's last 128 ids). The head checks at build time
   that this range is inside the vocabulary and collides neither with the built-in byte
   tokenizer's ids ``0..258`` nor (HF tokenizers) with a special id or an id of "Action: " / "|".
 - The postfix runs through the backbone's OWN layers with ``context.run_suffix``: at layer i it
@@ -22,16 +22,16 @@ Sequence (openpi's pi0-FAST layout)::
 - Loss: next-token cross-entropy (``lm_head`` on the final-normed hidden state) on the tokens
   the model must produce: FAST tokens, "|" and eos. "Action: " is given, never generated: decoding
   starts by feeding it (one prefill call), then greedy steps reuse the suffix keys/values
-  (``past_suffix``) until "|" (or eos) or ``fast_max_decode_len`` tokens.
+  (``past_suffix``) until "|" (or eos) or ``fast.max_decode_len`` tokens.
 - Chunks: the normalized chunk ``(H, action_dim)`` is encoded; steps masked out by
   ``action_is_pad`` are replaced by the last valid step (first valid one if none precedes).
 - Decoding failures (no "|" within the limit, a non-FAST token, a FAST sequence that does not
-  decode to ``H * action_dim`` coefficients) are never silent: ``fast_decode_fallback`` picks
+  decode to ``H * action_dim`` coefficients) are never silent: ``fast.decode_fallback`` picks
   ``"hold"`` (repeat, per batch row, the last action the policy executed from that row's previous
   chunk, i.e. its step ``n_action_steps - 1``; zeros if there is none yet), ``"zeros"``
   (normalized zeros, i.e. the middle of the normalized range) or ``"raise"``. Each failure is
   logged as a warning, counted in ``decode_stats`` and flagged in ``last_decode`` (``ok`` per
-  row, ``reasons``, the generated ``tokens``). ``fast_constrained_decoding=True`` masks the greedy
+  row, ``reasons``, the generated ``tokens``). ``fast.constrained_decoding=True`` masks the greedy
   choice to FAST tokens that fit the remaining coefficient count and forces "|" when it is
   reached, so every sequence decodes (the unconstrained default is openpi's behaviour).
 
@@ -92,14 +92,14 @@ class FASTHead(ActionHead):
     def __init__(self, cfg: ContextVLAConfig, fast_tokenizer: FASTTokenizer | None = None):
         super().__init__(cfg)
         if fast_tokenizer is None:
-            if not cfg.fast_tokenizer:
+            if not cfg.fast.tokenizer:
                 raise ValueError("action_head='fast' needs fast_tokenizer=<directory of a fitted FAST tokenizer> "
                                  "(fit one on the dataset's normalized actions with `contextvla fit-fast`)")
-            fast_tokenizer = FASTTokenizer.load(cfg.fast_tokenizer)
+            fast_tokenizer = FASTTokenizer.load(cfg.fast.tokenizer)
         self.fast = fast_tokenizer
         if (self.fast.action_horizon, self.fast.action_dim) != (cfg.action_horizon, cfg.action_dim):
             raise ValueError(
-                f"FAST tokenizer {cfg.fast_tokenizer!r} was fitted on chunks (H, D) = "
+                f"FAST tokenizer {cfg.fast.tokenizer!r} was fitted on chunks (H, D) = "
                 f"{(self.fast.action_horizon, self.fast.action_dim)}, the config has "
                 f"(action_horizon, action_dim) = {(cfg.action_horizon, cfg.action_dim)}")
         self._check_normalization(cfg)
@@ -111,7 +111,7 @@ class FASTHead(ActionHead):
                              f"(got {end}) and {ACTION_PREFIX!r} at least one")
         self.end_id, self.eos_id, self.pad_id = int(end[0]), int(text.eos_id), int(text.pad_id)
         vocab = cfg.backbone.vocab_size
-        self.top_id = vocab - 1 - cfg.fast_skip_tokens  # backbone id of FAST token 0
+        self.top_id = vocab - 1 - cfg.fast.skip_tokens  # backbone id of FAST token 0
         self.low_id = self.top_id - (self.fast.vocab_size - 1)  # backbone id of the last FAST token
         self._check_ids(text, vocab)
         # coefficients each FAST token stands for (constrained decoding)
@@ -130,7 +130,7 @@ class FASTHead(ActionHead):
         ours = {"mode": mode, "style": cfg.normalization_style if mode != "identity" else fitted["style"]}
         if fitted != ours:
             raise ValueError(
-                f"FAST tokenizer {cfg.fast_tokenizer!r} was fitted on actions normalized with {fitted['mode']!r} "
+                f"FAST tokenizer {cfg.fast.tokenizer!r} was fitted on actions normalized with {fitted['mode']!r} "
                 f"({fitted['style']} style), the policy normalizes them with {mode!r} ({cfg.normalization_style} "
                 f"style): its tokens would encode other numbers. Refit with `contextvla fit-fast --norm {mode} "
                 f"--norm-style {cfg.normalization_style}` or set normalization['action'] / normalization_style")
@@ -140,20 +140,20 @@ class FASTHead(ActionHead):
         if self.low_id < 0:
             raise ValueError(
                 f"backbone vocab_size={vocab} is too small for {self.fast.vocab_size} FAST tokens above "
-                f"fast_skip_tokens={self.cfg.fast_skip_tokens}: need vocab_size >= "
-                f"{self.fast.vocab_size + self.cfg.fast_skip_tokens + (259 if isinstance(text, ByteTokenizer) else 0)}")
+                f"fast.skip_tokens={self.cfg.fast.skip_tokens}: need vocab_size >= "
+                f"{self.fast.vocab_size + self.cfg.fast.skip_tokens + (259 if isinstance(text, ByteTokenizer) else 0)}")
         if isinstance(text, ByteTokenizer):
             if self.low_id < text.vocab_size:
                 raise ValueError(
                     f"FAST ids {rng} collide with the byte tokenizer's ids 0..{text.vocab_size - 1}: raise "
-                    f"backbone vocab_size to >= {self.fast.vocab_size + self.cfg.fast_skip_tokens + text.vocab_size}, "
-                    "lower fast_skip_tokens or fit a smaller FAST vocabulary")
+                    f"backbone vocab_size to >= {self.fast.vocab_size + self.cfg.fast.skip_tokens + text.vocab_size}, "
+                    "lower fast.skip_tokens or fit a smaller FAST vocabulary")
             return
         reserved = {self.end_id, self.eos_id, self.pad_id, *self.action_prefix_ids} | text.special_ids
         hit = sorted(i for i in reserved if self.low_id <= i <= self.top_id)
         if hit:
             raise ValueError(f"FAST ids {rng} collide with special / marker token ids {hit[:8]} of tokenizer "
-                             f"{self.cfg.tokenizer!r}; change fast_skip_tokens")
+                             f"{self.cfg.tokenizer!r}; change fast.skip_tokens")
 
     # ------------------------------------------------------------------------------------------
     # policy hooks
@@ -209,9 +209,9 @@ class FASTHead(ActionHead):
         tokens = self.fast.encode(x)
         seqs = [self.action_prefix_ids + self.to_vocab(t) + [self.end_id, self.eos_id] for t in tokens]
         longest = max(len(s) for s in seqs)
-        if longest - len(self.action_prefix_ids) > self.cfg.fast_max_decode_len:
-            log.warning("FAST: a training chunk needs %d generated tokens, more than fast_max_decode_len=%d",
-                        longest - len(self.action_prefix_ids), self.cfg.fast_max_decode_len)
+        if longest - len(self.action_prefix_ids) > self.cfg.fast.max_decode_len:
+            log.warning("FAST: a training chunk needs %d generated tokens, more than fast.max_decode_len=%d",
+                        longest - len(self.action_prefix_ids), self.cfg.fast.max_decode_len)
         ids = torch.full((len(seqs), longest), self.pad_id, dtype=torch.long)
         target = torch.zeros(len(seqs), longest, dtype=torch.bool)
         for b, s in enumerate(seqs):
@@ -263,7 +263,7 @@ class FASTHead(ActionHead):
         ids = torch.tensor(self.action_prefix_ids, device=device)[None].expand(b, -1)
         h, past = self.run(backbone, prefix, ids, 0)  # prefill of the postfix
         start = ids.shape[1]
-        steps = forced.shape[1] if forced is not None else self.cfg.fast_max_decode_len
+        steps = forced.shape[1] if forced is not None else self.cfg.fast.max_decode_len
         remaining = torch.full((b,), self.fast.num_coefficients, dtype=torch.long, device=device)
         done = torch.zeros(b, dtype=torch.bool, device=device)
         out, all_logits = [], []
@@ -274,7 +274,7 @@ class FASTHead(ActionHead):
             if forced is not None:
                 nxt = forced[:, s].to(device)
             else:
-                if self.cfg.fast_constrained_decoding:
+                if self.cfg.fast.constrained_decoding:
                     logits = self._constrain(logits, remaining)
                 nxt = torch.where(done, torch.full_like(done, self.eos_id, dtype=torch.long), logits.argmax(-1))
                 t = self.top_id - nxt
@@ -308,7 +308,7 @@ class FASTHead(ActionHead):
         for i, row in enumerate(tokens.tolist()):
             reason = None
             if self.end_id not in row:
-                reason = f"no end marker {END_MARKER!r} within fast_max_decode_len={self.cfg.fast_max_decode_len}"
+                reason = f"no end marker {END_MARKER!r} within fast.max_decode_len={self.cfg.fast.max_decode_len}"
             else:
                 body = row[: row.index(self.end_id)]
                 fast_ids = [self.top_id - v for v in body]
@@ -335,7 +335,7 @@ class FASTHead(ActionHead):
         tokens, _ = self.generate(backbone, prefix)
         chunks, ok, reasons = self.tokens_to_chunks(tokens.cpu())
         b = chunks.shape[0]
-        mode = self.cfg.fast_decode_fallback
+        mode = self.cfg.fast.decode_fallback
         failed = [i for i in range(b) if not ok[i]]
         if failed:
             detail = "; ".join(f"row {i}: {reasons[i]}" for i in failed[:4])

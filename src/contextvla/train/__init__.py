@@ -27,7 +27,7 @@ __all__ = [
 
 _LAZY = {
     "ConfigError": ".config", "TrainConfig": ".config", "load_config": ".config",
-    "TRAIN_PRESETS": ".presets",
+    "TRAIN_PRESETS": "..presets",
     "TrainError": ".errors", "NonFiniteLossError": ".errors", "DataLoadError": ".errors",
     "CheckpointWriteError": ".errors",
     "Trainer": ".loop", "TrainResult": ".loop", "train": ".loop",

@@ -1,8 +1,10 @@
 """``TrainConfig``: everything a training run needs, as plain data that round-trips through YAML/JSON.
 
 Resolution order (later wins): the dataclass defaults, the named train preset
-(:mod:`.presets`), the config file, then dotted command-line overrides such as
-``optimizer.lr=1e-4`` or ``policy.num_frames=4``. ``policy`` holds overrides of the policy
+(:mod:`contextvla.presets`), the config file, then dotted command-line overrides such as
+``optimizer.lr=1e-4`` or ``policy.num_frames=4``. Each layer is merged with the one merge rule and
+the result built with the one builder of :mod:`contextvla.schema` (the same two the policy config
+uses): mappings merge key by key, ``policy.normalization`` is replaced whole. ``policy`` holds overrides of the policy
 preset ``policy_preset`` (a :class:`contextvla.config.ContextVLAConfig` preset); it is validated
 by building the policy config (:meth:`TrainConfig.policy_config`).
 
@@ -22,8 +24,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import types
-import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,15 +31,16 @@ from typing import Any
 
 import yaml
 
+from ..heads.configs import nest_flat_keys
+from ..schema import ConfigError, build, merge
+
+__all__ = ["ConfigError", "TrainConfig", "load_config", "merge", "parse_override", "read_config_file", "resolve_dict"]
+
 PRECISIONS = ("auto", "fp32", "bf16")
 SCHEDULERS = ("cosine", "linear", "constant")
 OPTIMIZERS = ("adamw",)
 STRATEGIES = ("ddp", "fsdp")
 DEVICES = ("auto", "cpu", "cuda")
-
-
-class ConfigError(ValueError):
-    """A train config that cannot be used (unknown key, bad value, bad override)."""
 
 
 @dataclass
@@ -174,7 +175,7 @@ class DistributedConfig:
 
 @dataclass
 class TrainConfig:
-    preset: str = "custom"  # the train preset this config started from (see presets.py)
+    preset: str = "custom"  # the train preset this config started from (see presets/train.py)
     name: str | None = None  # run name (default: the config file's stem or the preset)
     policy_preset: str = "tiny"  # a contextvla.config preset: tiny | small | cpu-small | pi0
     policy: dict[str, Any] = field(default_factory=dict)  # overrides of the policy preset's fields
@@ -335,104 +336,13 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        return _build(cls, d, "")
+        return build(cls, d)
 
     def save(self, path: str | Path) -> None:
         path = Path(path)
         text = (json.dumps(self.to_dict(), indent=2) + "\n" if path.suffix == ".json"
                 else yaml.safe_dump(self.to_dict(), sort_keys=False))
         path.write_text(text)
-
-
-# ----------------------------------------------------------------------------------------------
-# building dataclasses from dicts, with type coercion (YAML reads "1e-4" as a string)
-# ----------------------------------------------------------------------------------------------
-def _build(cls: type, d: Any, where: str) -> Any:
-    if not isinstance(d, dict):
-        raise ConfigError(f"{where or cls.__name__}: expected a mapping, got {type(d).__name__}: {d!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - fields)
-    if unknown:
-        raise ConfigError(f"unknown config key(s) {[_join(where, k) for k in unknown]}; "
-                          f"known keys{' under ' + where if where else ''}: {sorted(fields)}")
-    kwargs = {}
-    for name, value in d.items():
-        hint = hints[name]
-        key = _join(where, name)
-        if dataclasses.is_dataclass(hint):
-            kwargs[name] = value if isinstance(value, hint) else _build(hint, value, key)
-        else:
-            kwargs[name] = _coerce(hint, value, key)
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where or cls.__name__}: {e}") from e
-
-
-def _join(where: str, key: str) -> str:
-    return f"{where}.{key}" if where else key
-
-
-def _coerce(hint: Any, value: Any, key: str) -> Any:
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(arg, value, key)
-            except ConfigError as e:
-                errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"{key}: bad value {value!r}")
-    if hint is Any:
-        return value
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0"):
-            return value.lower() in ("true", "yes", "1")
-        raise ConfigError(f"{key}: expected true/false, got {value!r}")
-    if hint is int:
-        if isinstance(value, bool):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        if isinstance(value, int):
-            return value
-        try:
-            f = float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}") from None
-        if f != int(f):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        return int(f)
-    if hint is float:
-        if isinstance(value, bool):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
-    if hint is str:
-        if isinstance(value, (dict, list)):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return str(value)
-    if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
-        item = args[0] if args else Any
-        out = [_coerce(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
-        return dict(value)
-    return value
 
 
 # ----------------------------------------------------------------------------------------------
@@ -475,20 +385,10 @@ def parse_override(text: str) -> dict[str, Any]:
     return out
 
 
-def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """Recursive dict merge (in place on ``base``; returns it). Lists and scalars are replaced."""
-    for k, v in overrides.items():
-        if isinstance(v, dict) and isinstance(base.get(k), dict):
-            merge(base[k], v)
-        else:
-            base[k] = copy.deepcopy(v)
-    return base
-
-
 def resolve_dict(file_dict: dict[str, Any] | None = None, overrides: Sequence[str] | dict[str, Any] = (),
                  preset: str | None = None) -> dict[str, Any]:
     """The merged config dict: defaults <- preset <- file <- overrides."""
-    from .presets import TRAIN_PRESETS, preset_overrides
+    from ..presets import TRAIN_PRESETS, preset_overrides
 
     file_dict = copy.deepcopy(file_dict or {})
     over: dict[str, Any] = {}
@@ -505,11 +405,23 @@ def resolve_dict(file_dict: dict[str, Any] | None = None, overrides: Sequence[st
     if name != "custom":
         if name not in TRAIN_PRESETS:
             raise ConfigError(f"unknown train preset {name!r}; known: {sorted(TRAIN_PRESETS)}")
-        merge(base, preset_overrides(name))
-    merge(base, file_dict)
-    merge(base, over)
+        merge(base, _nested_policy(preset_overrides(name), f"train preset {name!r}"))
+    merge(base, _nested_policy(file_dict, "the config file"))
+    merge(base, _nested_policy(over, "the overrides"))
     base["preset"] = name
     return base
+
+
+def _nested_policy(layer: dict[str, Any], what: str) -> dict[str, Any]:
+    """``layer`` with its ``policy`` overrides' flat head keys (``dit_backbone_layers``) in their sub-config
+    (``dit.backbone_layers``), so that two layers spelling the same field differently merge into one."""
+    policy = layer.get("policy")
+    if not isinstance(policy, dict):
+        return layer
+    try:
+        return {**layer, "policy": nest_flat_keys(policy)}
+    except ValueError as e:
+        raise ConfigError(f"policy ({what}): {e}") from e
 
 
 def load_config(path: str | Path | None = None, overrides: Sequence[str] | dict[str, Any] = (),

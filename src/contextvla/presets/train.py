@@ -86,7 +86,7 @@ def _groot() -> dict[str, Any]:
     d = _pi0()
     d["optimizer"] = dict(name="adamw", lr=1e-4, betas=[0.95, 0.999], weight_decay=1e-5)
     d["scheduler"] = dict(name="cosine", warmup_steps=3000, min_lr_ratio=0.0)
-    d["policy"] = dict(action_head="dit", dit_backbone_layers=12, dit_freeze_backbone=True)
+    d["policy"] = dict(action_head="dit", dit=dict(backbone_layers=12, freeze_backbone=True))
     d["freeze"] = dict(backbone=True)
     return d
 

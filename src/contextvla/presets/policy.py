@@ -1,8 +1,8 @@
 """The named policy presets (``ContextVLAConfig.from_preset(name, **overrides)``).
 
 Each preset is a function returning a plain dict of overrides on the ``ContextVLAConfig`` defaults
-(JSON-shaped, nested like ``to_dict()``), so a preset is data that ``config.py`` merges and
-validates. Imports nothing.
+(JSON-shaped, nested like ``to_dict()``: the head fields under ``fast`` / ``dit``), so a preset is
+data that ``config.py`` merges and validates. Imports nothing.
 """
 
 from __future__ import annotations
@@ -34,14 +34,9 @@ def _tiny() -> dict[str, Any]:
         num_inference_steps=4,
         max_text_len=48,
         # heads: pi0-FAST (a tokenizer must still be named) and a 3-of-4-block DiT (n=2 < L=3)
-        fast_max_decode_len=40,
-        dit_backbone_layers=3,
-        dit_hidden_size=32,
-        dit_num_layers=2,
-        dit_num_heads=2,
-        dit_vl_self_attn_layers=1,
-        dit_num_future_tokens=4,
-        dit_num_embodiments=2,
+        fast=dict(max_decode_len=40),
+        dit=dict(backbone_layers=3, hidden_size=32, num_layers=2, num_heads=2, vl_self_attn_layers=1,
+                 num_future_tokens=4, num_embodiments=2),
     )
 
 
@@ -70,14 +65,9 @@ def _small() -> dict[str, Any]:
         num_inference_steps=10,
         max_text_len=48,
         # heads: trained from scratch here, so the DiT head trains its (4-of-6-block) backbone too
-        fast_max_decode_len=64,
-        dit_backbone_layers=4,
-        dit_freeze_backbone=False,
-        dit_hidden_size=96,
-        dit_num_layers=4,
-        dit_num_heads=4,
-        dit_vl_self_attn_layers=1,
-        dit_num_future_tokens=8,
+        fast=dict(max_decode_len=64),
+        dit=dict(backbone_layers=4, freeze_backbone=False, hidden_size=96, num_layers=4, num_heads=4,
+                 vl_self_attn_layers=1, num_future_tokens=8),
     )
 
 
@@ -183,7 +173,7 @@ def _qwen_3b() -> dict[str, Any]:
     # 16 heads / 2 kv heads, head_dim 128, mRoPE (16, 24, 24), rope_theta 1e6) with the vocabulary expanded to
     # 153713 for 2048 FAST tokens (ids 151665..153712, untied lm_head), 8 frames x 3 views, n = 2, LIBERO
     # H = 10, D = 7 (huiwon/ContextVLA-3B-Qwen2.5VL-FAST; load it with backbone.pretrained, see
-    # backbones/qwen_checkpoint.py). fast_skip_tokens=0 puts our FAST ids on that same range.
+    # backbones/qwen_checkpoint.py). fast.skip_tokens=0 puts our FAST ids on that same range.
     return dict(
         backbone=dict(
             family="qwen2_5_vl",
@@ -208,8 +198,7 @@ def _qwen_3b() -> dict[str, Any]:
         action_horizon=10,
         n_action_steps=10,
         action_head="fast",
-        fast_skip_tokens=0,
-        fast_max_decode_len=256,
+        fast=dict(skip_tokens=0, max_decode_len=256),
         tokenizer="Qwen/Qwen2.5-VL-3B-Instruct",
         max_text_len=64,
         normalization={"observation.state": "quantile", "action": "quantile"},
