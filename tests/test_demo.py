@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from contextvla import demo, experiments
+from contextvla.apps import demo, experiments
 from contextvla.cli import main
 
 from helpers import InProcessTrain

@@ -19,8 +19,8 @@ KNOWN_LAZY_CYCLES = {
     # constructors on the class whose implementations build that class (pretrained.load_pi0,
     # adapters.load_adapter_dir): the class cannot import them at the top, they import it.
     frozenset({"contextvla.adapters", "contextvla.policy", "contextvla.pretrained"}),
-    # reproduce / ranking (the experiment drivers, owned elsewhere): left as they are.
-    frozenset({"contextvla.ranking", "contextvla.reproduce"}),
+    # reproduce / ranking (the experiment drivers in contextvla.apps, owned elsewhere): left as they are.
+    frozenset({"contextvla.apps.ranking", "contextvla.apps.reproduce"}),
 }
 
 
@@ -125,6 +125,16 @@ def test_lazy_imports_add_only_the_known_cycles():
     mods = _modules()
     cycles = set(_cycles({m: _imports(m, mods, lazy=True) for m in mods}))
     assert cycles <= KNOWN_LAZY_CYCLES, [sorted(c) for c in cycles - KNOWN_LAZY_CYCLES]
+
+
+def test_the_library_does_not_import_the_applications():
+    """``contextvla.apps`` (demo, reproduce, ranking, ...) builds on the library; only the CLI's table names them
+    (as strings), so no library module imports them, lazily or not."""
+    mods = _modules()
+    apps = {m for m in mods if m == f"{PACKAGE}.apps" or m.startswith(f"{PACKAGE}.apps.")}
+    assert {f"{PACKAGE}.apps.demo", f"{PACKAGE}.apps.reproduce", f"{PACKAGE}.apps.ranking"} <= apps
+    users = {m: sorted(_imports(m, mods, lazy=True) & apps) for m in mods if m not in apps}
+    assert not {m: deps for m, deps in users.items() if deps}
 
 
 def test_the_checker_sees_a_planted_cycle(tmp_path):

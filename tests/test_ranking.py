@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from contextvla import ranking, ranking_report
+from contextvla.apps import ranking, ranking_report
 from contextvla.cli import main
-from contextvla.experiments import train_command
+from contextvla.apps.experiments import train_command
 
 
 def _args(**kw):
@@ -132,7 +132,7 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
     deleted, a second invocation finds everything done and only rewrites the report."""
     from dataclasses import replace
 
-    from contextvla import experiments
+    from contextvla.apps import experiments
     from helpers import InProcessTrain
 
     monkeypatch.setattr(experiments, "POLL_S", 0.01)

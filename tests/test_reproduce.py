@@ -1,5 +1,5 @@
 """`contextvla reproduce`: the run plan, the budgets, resumability, the tables, the errors; and the shared
-training orchestration of `contextvla.experiments` (parallel subprocesses, resume, failures)."""
+training orchestration of `contextvla.apps.experiments` (parallel subprocesses, resume, failures)."""
 
 import argparse
 import json
@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from contextvla import experiments, reproduce
+from contextvla.apps import experiments, reproduce
 from contextvla.cli import main
 from contextvla.config import ContextVLAConfig
-from contextvla.experiments import TrainRun, TrainRunError, train_runs
-from contextvla.reproduce import ReproduceError, build_plan, check_plan
+from contextvla.apps.experiments import TrainRun, TrainRunError, train_runs
+from contextvla.apps.reproduce import ReproduceError, build_plan, check_plan
 
 from helpers import InProcessTrain
 
@@ -243,7 +243,7 @@ def test_reproduce_shares_the_job_slots_across_tasks_and_evaluates_each_task_whe
 
 
 def test_demo_trains_through_the_shared_orchestration(tmp_path, fake_trainer, capsys):
-    from contextvla import demo
+    from contextvla.apps import demo
 
     launched, *_ = fake_trainer
     args = argparse.Namespace(steps=3, batch_size=8, seed=1, jobs=2, threads=1, overrides=["policy.compress_layer=1"])

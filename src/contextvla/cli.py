@@ -25,9 +25,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("contextvla.serve.cli", "serve a policy over websockets (openpi protocol)"),
     "export": ("contextvla.export", "write a plain policy directory from a checkpoint (--merge: fold LoRA in)"),
     "fit-fast": ("contextvla.tokenizers.cli", "fit a FAST action tokenizer on a dataset's action chunks"),
-    "reproduce": ("contextvla.reproduce", "train and evaluate the paper-style table on the built-in tasks"),
-    "demo": ("contextvla.demo", "the quickstart: ContextVLA vs single-frame on pnp-twice (or --task)"),
-    "validate": ("contextvla.validate", "the quickstart's recipe on every built-in task and camera setup"),
+    "reproduce": ("contextvla.apps.reproduce", "train and evaluate the paper-style table on the built-in tasks"),
+    "demo": ("contextvla.apps.demo", "the quickstart: ContextVLA vs single-frame on pnp-twice (or --task)"),
+    "validate": ("contextvla.apps.validate", "the quickstart's recipe on every built-in task and camera setup"),
 }
 
 

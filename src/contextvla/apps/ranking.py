@@ -17,7 +17,7 @@ same recipe: ``cpu-demo``'s 1500 steps, batch 32, AdamW 1e-3 with warmup and cos
 Protocol: every (regime, task, method) cell is trained with each of ``--seeds`` (default 0, 1, 2:
 data order, initialization where there is one, flow noise) on the same demonstrations, and every
 run is evaluated on the same ``--eval-episodes`` (default 50) episode seeds ``EVAL_SEED + i``, so
-runs pair by episode across methods, seeds and regimes. The report (:mod:`contextvla.ranking_report`)
+runs pair by episode across methods, seeds and regimes. The report (:mod:`contextvla.apps.ranking_report`)
 gives each cell's mean over seeds with a hierarchical-bootstrap 95% interval and the per-seed
 numbers, and paired seed x episode bootstrap tests (:mod:`contextvla.eval.seed_stats`). For every
 contextvla run, ``contextvla inspect`` records what its context token carries (attention mass, a
@@ -237,7 +237,7 @@ def inspected(s: Settings, c: Cell) -> bool:
 # stages
 # ----------------------------------------------------------------------------------------------
 def ensure_task_data(s: Settings, task: str) -> Path:
-    from .sim.generate import generate_dataset, read_summary
+    from ..sim.generate import generate_dataset, read_summary
 
     path = s.out / "data" / task
     if (path / "meta" / "info.json").is_file():
@@ -253,7 +253,7 @@ def ensure_task_data(s: Settings, task: str) -> Path:
 def ensure_base(s: Settings) -> Path:
     """The mixture dataset with variants, the single-frame base trained on it, and what it does alone."""
     from .experiments import train_runs
-    from .sim.generate import generate_dataset
+    from ..sim.generate import generate_dataset
 
     b, root = BASE, base_dir(s)
     data = root / "data"
@@ -278,7 +278,7 @@ def ensure_base(s: Settings) -> Path:
 def _evaluate(ckpt: Path, task: str, out: Path, s: Settings, name: str, policy_kwargs: dict | None = None) -> None:
     import torch
 
-    from .eval import compare
+    from ..eval import compare
 
     staging = out.parent / f".{out.name}.new"
     if staging.exists():
@@ -417,7 +417,7 @@ def protocol_record(s: Settings) -> dict[str, Any]:
 
 def _checkout() -> str | None:
     try:
-        root = Path(__file__).resolve().parents[2]
+        root = Path(__file__).resolve().parents[3]
         out = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
         return out.stdout.strip() or None
     except OSError:

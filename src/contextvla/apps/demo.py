@@ -107,7 +107,7 @@ def cameras_of(args: argparse.Namespace) -> list[str]:
 
 
 def generate(path: Path, args: argparse.Namespace) -> Path:
-    from .sim.generate import generate_dataset
+    from ..sim.generate import generate_dataset
 
     if (path / "meta" / "info.json").is_file():
         print(f"[1/4] dataset: reusing {path}")
@@ -148,8 +148,8 @@ def eval_policy(out: Path, name: str, episodes: int, seed: int, workers: int, pr
                 threads: int | None = None, task: str = TASK) -> None:
     """Both checks for one trained policy, on seeds ``seed .. seed + episodes - 1``; a check whose
     ``results.json`` already holds these seeds (and is newer than the checkpoint) is skipped."""
-    from .eval import evaluate
-    from .eval.policies import HandoverFactory
+    from ..eval import evaluate
+    from ..eval.policies import HandoverFactory
     from .experiments import evaluated
 
     if threads is not None:
@@ -192,8 +192,8 @@ class PipelinedEvaluation:
             self.background[run.name] = proc
 
     def finish(self) -> dict[str, dict]:
-        from .eval import write_comparison
-        from .eval.results import StoredResult
+        from ..eval import write_comparison
+        from ..eval.results import StoredResult
         from .experiments import read_json
 
         for name in RUNS:
@@ -220,7 +220,7 @@ class PipelinedEvaluation:
 def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wall: float,
               args: argparse.Namespace) -> str:
     from .experiments import plot_training_curves, rate_cell
-    from .train.logging import plot_loss_curve
+    from ..train.logging import plot_loss_curve
 
     rows = []
     for name in RUNS:
@@ -278,7 +278,7 @@ def quick(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from . import ContextVLAConfig, ContextVLAPolicy
+    from .. import ContextVLAConfig, ContextVLAPolicy
 
     torch.manual_seed(args.seed)
     cfg = ContextVLAConfig.from_preset("tiny", normalization={"observation.state": "identity", "action": "identity"})

@@ -68,8 +68,8 @@ def run(args: argparse.Namespace) -> int:
 
 def cell_row(task: str, setup: str, cell: Path) -> dict[str, Any]:
     """One row of the table from a finished cell's stored evaluations."""
-    from .eval.results import StoredResult
-    from .eval.stats import mcnemar_exact_p
+    from ..eval.results import StoredResult
+    from ..eval.stats import mcnemar_exact_p
 
     row: dict[str, Any] = {"task": task, "cameras": setup}
     for check in demo.CHECKS:

@@ -15,8 +15,8 @@ import math
 from pathlib import Path
 from typing import Any
 
-from .eval.seed_stats import paired_seed_bootstrap, seed_summary
-from .eval.stats import mcnemar_exact_p
+from ..eval.seed_stats import paired_seed_bootstrap, seed_summary
+from ..eval.stats import mcnemar_exact_p
 from .experiments import read_json
 
 PAIRS = (("contextvla", "drop"), ("contextvla", "full"), ("contextvla", "single"), ("drop", "full"),

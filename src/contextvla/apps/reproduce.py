@@ -202,7 +202,7 @@ def build_plan(suite: str = "nonmarkov", tasks: list[str] | None = None, only: l
 
 def check_plan(plan: Plan, budget: Budget, extra: list[str]) -> None:
     """Resolve every run's train config now: a bad ``--set`` raises, a run the policy cannot build is skipped."""
-    from .train.config import ConfigError, load_config
+    from ..train.config import ConfigError, load_config
 
     common = [f"steps={budget.steps}", *_common(budget, 0)]
     try:
@@ -234,7 +234,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--protocol", choices=("tables", "ranking"), default="tables",
                    help="tables: the paper-style Table 4 / Table 7 runs (one training seed, below); ranking: several "
-                        "training seeds per cell in three regimes, paired seed x episode statistics (contextvla.ranking)")
+                        "training seeds per cell in three regimes, paired seed x episode statistics (contextvla.apps.ranking)")
     ranking.add_arguments(p)
     p.add_argument("--suite", choices=sorted(SUITES), default="nonmarkov", help="the task suite")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="cpu",
@@ -311,7 +311,7 @@ def describe(plan: Plan, budget: Budget, args: argparse.Namespace, out: Path) ->
 # the stages
 # ----------------------------------------------------------------------------------------------
 def ensure_dataset(task: str, path: Path, budget: Budget, seed: int) -> Path:
-    from .sim.generate import generate_dataset, read_summary
+    from ..sim.generate import generate_dataset, read_summary
 
     if (path / "meta" / "info.json").is_file():
         s = read_summary(path)
@@ -369,8 +369,8 @@ def _eval_seeds(args: argparse.Namespace, budget: Budget) -> list[int]:
 
 def evaluate_task(out: Path, task: str, names: list[str], budget: Budget, args: argparse.Namespace) -> None:
     """Evaluate the runs of ``task`` not yet evaluated on these seeds; rewrite the task's comparison files."""
-    from .eval import compare, write_comparison
-    from .eval.results import StoredResult
+    from ..eval import compare, write_comparison
+    from ..eval.results import StoredResult
 
     eval_dir, seeds = out / "eval" / task, _eval_seeds(args, budget)
     ckpts = {n: out / "runs" / task / n / "final" for n in names}
@@ -417,7 +417,7 @@ def _eval_threads(budget: Budget):
 # ----------------------------------------------------------------------------------------------
 def collect(out: Path, plan: Plan, budget: Budget, args: argparse.Namespace, wall_s: float) -> dict[str, Any]:
     """``results.json``'s content: one record per planned run, read from its train / eval jsons."""
-    from .eval import mcnemar_exact_p
+    from ..eval import mcnemar_exact_p
 
     seeds = _eval_seeds(args, budget)
     records = []
