@@ -17,7 +17,7 @@ Side environment (the official code pins transformers 4.53.2; this project needs
 
 The official side (``scripts/official_contextvla_side.py``, run with the side interpreter) draws the weights,
 saves them as its trainer does and reloads them through its own ``from_pretrained``; this side loads the same
-files with ``backbones/qwen_checkpoint.load_checkpoint`` (official layout, FAST rows reversed). Both get the
+files with ``weights/qwen.load_checkpoint`` (official layout, FAST rows reversed). Both get the
 same pixels (our ``patchify``, which the tests check against Qwen's image processor), the same text ids (our
 byte tokenizer's: the Qwen tokenizer cannot be downloaded here; the chat template's own tokens use their Qwen2
 vocabulary ids) and the same FAST tokens (teacher forcing). The logits compared are those at the K + 1
@@ -185,7 +185,7 @@ def main() -> int:
     commit = subprocess.run(["git", "-C", str(qwen_fast.parent), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip() or "unknown commit"
 
-    from contextvla.backbones.qwen_checkpoint import load_checkpoint
+    from contextvla.weights.qwen import load_checkpoint
     from contextvla.tokenizers.fast import FASTTokenizer, smooth_action_chunks
 
     with tempfile.TemporaryDirectory(prefix="official-contextvla-") as tmp:

@@ -6,7 +6,7 @@ Two processes. ``scripts/pi0_parity_reference.py`` runs in a side environment wi
 0.6.1 (Python 3.12): it builds LeRobot's ``PI0Policy`` at small dimensions, draws every parameter
 from a seeded normal, saves it with LeRobot's ``save_pretrained`` (with LeRobot's own pre/post
 processors and a tiny tokenizer) and writes its inputs and outputs. This script (the project's
-Python 3.11 venv) loads that directory with ``contextvla.pretrained.load_pi0(strict=True)`` and
+Python 3.11 venv) loads that directory with ``contextvla.weights.pi0.load_pi0(strict=True)`` and
 compares, for the same images, token ids, state, noise and time:
 
 - fp32, ``single``: ``PI0Pytorch.sample_actions`` and the training loss (``PI0Pytorch.forward``
@@ -99,7 +99,7 @@ def dims_overrides(info: dict) -> dict:
 
 
 def load(ckpt: Path, info: dict, **overrides):
-    from contextvla.pretrained import load_pi0
+    from contextvla.weights.pi0 import load_pi0
 
     return load_pi0(ckpt, strict=True, **{"dtype": "float32", **dims_overrides(info), **overrides}).eval()
 
@@ -170,7 +170,7 @@ def check_resize(ref: dict, info: dict) -> float:
 
 
 def check_dtypes(policy, info: dict) -> tuple[int, int]:
-    from contextvla.pretrained_keys import map_pi0_key
+    from contextvla.weights.pi0_keys import map_pi0_key
 
     params = dict(policy.named_parameters(remove_duplicate=False))
     same = total = 0
@@ -186,7 +186,7 @@ def check_dtypes(policy, info: dict) -> tuple[int, int]:
 def check_real_keys(info: dict) -> tuple[bool, bool]:
     """(fixture == LeRobot's real-dims state dict, LeRobot's keys map one-to-one onto our pi0 preset)."""
     from contextvla import ContextVLAConfig, ContextVLAPolicy
-    from contextvla.pretrained_keys import map_pi0_key
+    from contextvla.weights.pi0_keys import map_pi0_key
 
     real = info["real_keys"]
     fixture = json.loads((ROOT / "tests" / "fixtures" / "pi0_keys.json").read_text())["keys"]

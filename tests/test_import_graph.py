@@ -16,9 +16,9 @@ PACKAGE = "contextvla"
 
 KNOWN_LAZY_CYCLES = {
     # ContextVLAPolicy.from_pi0 / from_paligemma / from_pretrained (a LoRA directory) are documented
-    # constructors on the class whose implementations build that class (pretrained.load_pi0,
+    # constructors on the class whose implementations build that class (weights.pi0.load_pi0,
     # adapters.load_adapter_dir): the class cannot import them at the top, they import it.
-    frozenset({"contextvla.adapters", "contextvla.policy", "contextvla.pretrained"}),
+    frozenset({"contextvla.adapters", "contextvla.policy", "contextvla.weights.pi0"}),
     # reproduce / ranking (the experiment drivers in contextvla.apps, owned elsewhere): left as they are.
     frozenset({"contextvla.apps.ranking", "contextvla.apps.reproduce"}),
 }

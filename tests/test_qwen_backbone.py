@@ -11,7 +11,7 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context
 from contextvla.backbones import blocks, build_backbone
-from contextvla.backbones import qwen_checkpoint as qc
+from contextvla.weights import qwen as qc
 from contextvla.backbones.qwen2_5_vl import Qwen25VLBackbone, hf_config
 from contextvla.tokenizers.fast import FASTTokenizer
 

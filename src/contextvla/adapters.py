@@ -134,7 +134,7 @@ def add_lora(policy: nn.Module, parts: dict[str, dict[str, Any]]) -> dict[str, i
             if hasattr(layer, "lora_A"):
                 # peft casts each adapted Linear's input to the adapter's dtype (fp32), and autocast casts that
                 # copy back to bf16 and saves it for backward: one copy per projection. Under autocast the cast
-                # is not needed, and a loaded mixed-dtype policy runs each stack in one dtype (pretrained.py).
+                # is not needed, and a loaded mixed-dtype policy runs each stack in one dtype (weights/pi0.py).
                 layer.cast_input_dtype_enabled = False
         n = 0
         for name, p in module.named_parameters():
@@ -254,7 +254,7 @@ def build_base(meta: dict[str, Any], config: Any, stats: dict | None, directory:
     base = meta["base"]
     source = _resolve_base(base, directory)
     if base["kind"] == "pi0":
-        from .pretrained import load_pi0
+        from .weights.pi0 import load_pi0
 
         fields = {k: v for k, v in config.to_dict().items() if k != "preset"}
         policy = load_pi0(source, dtype=None, stats=False, preset=config.preset, **fields)
@@ -265,7 +265,7 @@ def build_base(meta: dict[str, Any], config: Any, stats: dict | None, directory:
         return policy
     if base["kind"] != "dir":
         raise AdapterError(f"{directory / ADAPTER_CONFIG}: unknown base kind {base['kind']!r} (known: pi0, dir)")
-    from .pretrained import cast_like_file
+    from .weights.pi0 import cast_like_file
     from safetensors.torch import load_model
 
     policy = ContextVLAPolicy(config, stats, load_backbone_weights=False)
@@ -362,7 +362,7 @@ def load_adapter_dir(directory: str | Path, map_location: str | torch.device = "
         for n, t in tensors.items():
             params[n].copy_(t)
     if not for_training:
-        from .pretrained import uniform_stack_dtypes
+        from .weights.pi0 import uniform_stack_dtypes
 
         uniform_stack_dtypes(policy)
     return policy.to(map_location)

@@ -251,15 +251,15 @@ class ContextVLAPolicy(nn.Module):
 
     @classmethod
     def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
-        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see ``pretrained.py``."""
-        from .pretrained import load_pi0
+        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see ``weights/pi0.py``."""
+        from .weights.pi0 import load_pi0
 
         return load_pi0(path_or_repo_id, **overrides)
 
     @classmethod
     def from_paligemma(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
         """Backbone from a plain Hugging Face PaliGemma checkpoint, freshly initialised action expert."""
-        from .pretrained import load_paligemma
+        from .weights.pi0 import load_paligemma
 
         return load_paligemma(path_or_repo_id, **overrides)
 
@@ -284,7 +284,7 @@ class ContextVLAPolicy(nn.Module):
             config = config.replace(**overrides)
         stats = json.loads((d / STATS_NAME).read_text()) if (d / STATS_NAME).is_file() else None
         policy = cls(config, stats, load_backbone_weights=False)
-        from .pretrained import cast_like_file, uniform_stack_dtypes
+        from .weights.pi0 import cast_like_file, uniform_stack_dtypes
 
         cast_like_file(policy, d / WEIGHTS_NAME)  # a bf16 checkpoint stays bf16
         load_model(policy, str(d / WEIGHTS_NAME), strict=True, device=str(map_location))

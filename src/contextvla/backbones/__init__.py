@@ -4,7 +4,7 @@ capabilities a backbone declares), found by ``config.backbone.family`` in the re
 - ``"paligemma"``: ``PaliGemmaBackbone`` (SigLIP + Gemma, 1-D RoPE), ``backbones/paligemma.py``;
   the SigLIP tower has MEM's space-time layers (trait ``"vision_memory"``, ``mode="mem"``);
 - ``"qwen2_5_vl"``: ``Qwen25VLBackbone`` (Qwen2.5-VL ViT + Qwen2, 3-D mRoPE), ``backbones/qwen2_5_vl.py``;
-  the official ContextVLA checkpoint loads with ``backbones/qwen_checkpoint.py``.
+  the official ContextVLA checkpoint loads with ``weights/qwen.py``.
 
 ``BACKBONES`` validates ``backbone.family`` (and, through its traits, which modes a family
 supports) in ``contextvla.config``; ``build_backbone`` constructs one (also when a checkpoint

@@ -138,7 +138,7 @@ class Qwen25VLBackbone(VLMBackbone):
         self.register_buffer("pixel_mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)
         if cfg.pretrained and load_pretrained:
-            from .qwen_checkpoint import load_checkpoint
+            from ..weights.qwen import load_checkpoint
 
             load_checkpoint(self, cfg.pretrained)
 

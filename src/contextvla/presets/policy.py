@@ -173,7 +173,7 @@ def _qwen_3b() -> dict[str, Any]:
     # 16 heads / 2 kv heads, head_dim 128, mRoPE (16, 24, 24), rope_theta 1e6) with the vocabulary expanded to
     # 153713 for 2048 FAST tokens (ids 151665..153712, untied lm_head), 8 frames x 3 views, n = 2, LIBERO
     # H = 10, D = 7 (huiwon/ContextVLA-3B-Qwen2.5VL-FAST; load it with backbone.pretrained, see
-    # backbones/qwen_checkpoint.py). fast.skip_tokens=0 puts our FAST ids on that same range.
+    # weights/qwen.py). fast.skip_tokens=0 puts our FAST ids on that same range.
     return dict(
         backbone=dict(
             family="qwen2_5_vl",

@@ -186,7 +186,7 @@ def load_pretrained_spec(init_from: str, cfg: TrainConfig, dtype: str | None = "
     :func:`prepare_for_training` casts them next; bf16 autocast comes from ``precision``):
     ``pi0:<dir or repo id>`` (LeRobot / openpi pi0) or ``paligemma:<dir or repo id>`` (backbone only).
     The train config's ``policy`` overrides apply (mode, num_frames, cameras, dims, ...)."""
-    from ..pretrained import load_paligemma, load_pi0
+    from ..weights.pi0 import load_paligemma, load_pi0
 
     kind, source = pretrained_spec(init_from)  # type: ignore[misc]
     loader = load_pi0 if kind == "pi0" else load_paligemma

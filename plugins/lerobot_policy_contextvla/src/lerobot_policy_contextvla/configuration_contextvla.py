@@ -74,7 +74,7 @@ class ContextVLAConfig(PreTrainedConfig):
     image_size: list[int] | None = None  # [height, width]
     image_resize: str | None = None  # off (a shape error) | pad (resize_with_pad, pi0's)
     # start from these weights when the policy is built fresh: "pi0:<dir>" (a LeRobot or openpi pi0
-    # checkpoint, contextvla.pretrained.load_pi0) or a contextvla checkpoint directory
+    # checkpoint, contextvla.weights.pi0.load_pi0) or a contextvla checkpoint directory
     init_from: str | None = None
     init_dtype: str = "float32"  # dtype the init_from pi0 weights are loaded in (float32 | bfloat16)
     # select_action / single-frame predict_action_chunk run through contextvla.inference.StreamingPolicy

@@ -1,7 +1,7 @@
 """``--policy.init_from``: the first weights of a fresh plugin policy.
 
 - ``pi0:<dir or hub id>``: a pi0 checkpoint in LeRobot's or openpi's PyTorch layout, through
-  :func:`contextvla.pretrained.load_pi0` (preset ``--policy.preset``, default dims of that preset,
+  :func:`contextvla.weights.pi0.load_pi0` (preset ``--policy.preset``, default dims of that preset,
   with ``--policy.overrides`` and the fields given on the command line, and the dataset's cameras,
   state and action sizes). In ``mode=single`` this computes what LeRobot's own pi0 computes.
 - a contextvla checkpoint directory (``contextvla train`` output): its config with the fields given
@@ -40,7 +40,7 @@ def load_initial(config: ContextVLAConfig) -> CorePolicy:
     spec = str(config.init_from)
     given = config.explicit_core_overrides()
     if spec.startswith("pi0:"):
-        from contextvla.pretrained import load_pi0
+        from contextvla.weights.pi0 import load_pi0
 
         loaded = load_pi0(spec[4:], preset=config.preset, dtype=config.init_dtype, stats=False,
                           **{**given, **_features(config), "normalization": dict(IDENTITY)})

@@ -30,9 +30,9 @@ one, shapes must match -- otherwise ``CheckpointError`` names the keys (nothing 
 Tied embeddings (``backbone.tie_word_embeddings=True``, e.g. the Qwen2.5-VL-3B base): a file
 without ``lm_head.weight`` is fine; one with it must equal ``embed_tokens``.
 
-FAST rows. Our FAST head maps FAST token ``t`` to id ``vocab_size - 1 - fast_skip_tokens - t``
+FAST rows. Our FAST head maps FAST token ``t`` to id ``vocab_size - 1 - fast.skip_tokens - t``
 (counting down); the official code uses ``151665 + t`` (counting up, ``<robot_action_t>``). With
-the ``qwen_3b`` preset (vocab 153713, ``fast_skip_tokens=0``) both use ids 151665..153712, in
+the ``qwen_3b`` preset (vocab 153713, ``fast.skip_tokens=0``) both use ids 151665..153712, in
 opposite order, so for the official layout the loader reverses those rows of ``embed_tokens``
 and ``lm_head`` (``reverse_fast_rows="auto"``); ``None`` keeps the file's order (what the library
 model loaded from the same file computes), ``(first_id, count)`` reverses another range.

@@ -10,7 +10,7 @@
 
 ``path_or_repo_id`` is a local directory or a Hugging Face Hub repo id (fetched with
 ``huggingface_hub.snapshot_download``; only weights, JSON, ``assets/`` and tokenizer files).
-Key names and the mapping are documented in ``pretrained_keys.py``.
+Key names and the mapping are documented in ``pi0_keys.py``.
 
 Strict by default: parameters the checkpoint lacks, checkpoint keys that map to nothing and shape
 mismatches are all named in one ``CheckpointMismatch`` (a ``ValueError``). With ``strict=False``
@@ -67,11 +67,11 @@ import torch
 from safetensors import safe_open
 from torch import nn
 
-from .config import ContextVLAConfig
-from .io_keys import ACTION_KEY as ACTION
-from .io_keys import STATE_KEY as STATE
-from .schema import merge
-from .pretrained_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
+from ..config import ContextVLAConfig
+from ..io_keys import ACTION_KEY as ACTION
+from ..io_keys import STATE_KEY as STATE
+from ..schema import merge
+from .pi0_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
                               map_paligemma_key, map_pi0_key, paligemma_config_overrides, pi0_config_overrides,
                               reference_pi0_key, stats_dict)
 
@@ -149,7 +149,7 @@ def load_paligemma(path_or_repo_id: str | Path, *, strict: bool = True, dtype: s
     overrides = _merge_dicts(_picked(report, paligemma_config_overrides(d)), config_overrides)
     cfg, _ = _build_config(d, ckpt, preset, overrides, False, report, pi0=False)
     policy = _skeleton(cfg, None)
-    from .heads import build_head
+    from ..heads import build_head
 
     # fresh values, exactly as ContextVLAPolicy initialises them, into the head the skeleton attached
     policy.head.load_state_dict(build_head(cfg).state_dict(), strict=True, assign=True)
@@ -334,7 +334,7 @@ def _params_on_meta() -> Iterator[None]:
 
 
 def _skeleton(cfg: ContextVLAConfig, stats: dict | None):
-    from .policy import ContextVLAPolicy
+    from ..policy import ContextVLAPolicy
 
     with _params_on_meta():
         return ContextVLAPolicy(cfg, stats, load_backbone_weights=False)

@@ -40,7 +40,7 @@ reads ``lm_head`` (pi0-FAST) refuses such a file. Equal tensors under both names
 Known non-parameter keys (never "unexpected", never required): the expert's ``lm_head`` above,
 ``*.rotary_emb.inv_freq`` / ``*.position_ids`` buffers (persisted by old ``transformers``), and the
 normalization buffers of LeRobot < 0.4 (``normalize_inputs.*``, ``normalize_targets.*``,
-``unnormalize_outputs.*``), which ``pretrained.py`` reads as normalization statistics.
+``unnormalize_outputs.*``), which ``pi0.py`` reads as normalization statistics.
 
 dtype rules (``FP32_RULES``), applied to our names when loading in bfloat16:
 
@@ -69,8 +69,8 @@ from typing import Any, Callable
 import torch
 from safetensors import safe_open
 
-from .io_keys import ACTION_KEY as ACTION
-from .io_keys import STATE_KEY as STATE
+from ..io_keys import ACTION_KEY as ACTION
+from ..io_keys import STATE_KEY as STATE
 
 LEROBOT, OPENPI, PALIGEMMA = "lerobot", "openpi", "paligemma"
 _LEROBOT_MODES = {"MEAN_STD": "mean_std", "QUANTILES": "quantile", "IDENTITY": "identity"}
@@ -114,7 +114,7 @@ def detect_layout(keys) -> str:
     if any(k.startswith("backbone.vlm.") for k in keys):
         hint = " It looks like a contextvla checkpoint: use ContextVLAPolicy.from_pretrained."
     elif any(paligemma_key(k) for k in keys):
-        hint = " It looks like a plain PaliGemma checkpoint: use contextvla.pretrained.load_paligemma."
+        hint = " It looks like a plain PaliGemma checkpoint: use contextvla.weights.pi0.load_paligemma."
     raise ValueError(f"not a pi0 checkpoint: no key starts with 'model.{PI0_ROOT}' (LeRobot) or "
                      f"'{PI0_ROOT}' (openpi PyTorch); first keys: {sorted(keys)[:3]}.{hint}")
 
@@ -183,7 +183,7 @@ FP32_RULES: dict[str, Callable[[str], bool]] = {LEROBOT: _lerobot_fp32, OPENPI: 
 
 
 # ----------------------------------------------------------------------------------------------
-# files that come with checkpoints (see pretrained.py for the search order)
+# files that come with checkpoints (see pi0.py for the search order)
 # ----------------------------------------------------------------------------------------------
 def find_stats(d: Path, ckpt: Any = None) -> tuple[dict | None, str | None, dict[str, str], str]:
     """(stats for ``observation.state`` / ``action``, the file they came from, normalization modes,
