@@ -9,14 +9,15 @@ data position restored from a checkpoint, a resumed run repeats the uninterrupte
 (on the same hardware and software; ``tests/test_train_resume.py`` checks it on CPU).
 
 Failure behavior (``docs/reliability.md``): bad configs, dataset/policy disagreements and a dataset
-that fails the cheap ``dataset verify`` check raise :class:`TrainError` in :meth:`Trainer.setup`,
-before the model is built. A NaN/inf loss or gradient is detected on all ranks before the optimizer
-step, which is then skipped and counted; ``max_nonfinite_steps`` in a row raise
-:class:`NonFiniteLossError` naming the step and the offending batches (:mod:`.faults`). Weights are
-checked finite before every save, so no checkpoint holds a corrupted model. A batch that cannot be
-loaded raises :class:`DataLoadError` naming its samples; a checkpoint that cannot be written
-(full disk) raises :class:`CheckpointWriteError` and leaves the previous one intact; ``--resume``
-skips damaged checkpoints (checksums in each checkpoint's manifest) and says so.
+that fails the cheap ``dataset verify`` check raise :class:`TrainError` in :meth:`Trainer.setup`
+(its steps: :mod:`.trainer_setup`), before the model is built. A NaN/inf loss or gradient is
+detected on all ranks before the optimizer step, which is then skipped and counted;
+``max_nonfinite_steps`` in a row raise :class:`NonFiniteLossError` naming the step and the offending
+batches (:mod:`.faults`). Weights are checked finite before every save, so no checkpoint holds a
+corrupted model. A batch that cannot be loaded raises :class:`DataLoadError` naming its samples; a
+checkpoint that cannot be written (full disk) raises :class:`CheckpointWriteError` and leaves the
+previous one intact; ``--resume`` skips damaged checkpoints (checksums in each checkpoint's
+manifest) and says so.
 """
 
 from __future__ import annotations
@@ -24,9 +25,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import random
-import shutil
 import time
 import warnings
 from collections.abc import Callable
@@ -41,36 +40,11 @@ from torch.utils.data import Dataset
 
 from . import checkpoint as ckpt_io
 from . import faults
-from ..data.features import describe as describe_features
-from .config import ConfigError, TrainConfig
-from .data import BatchStream, ShardedBatchSampler, mix_seed
-from .ema import EMA
+from .config import TrainConfig
+from .data import BatchStream, mix_seed
+from .errors import CheckpointWriteError, DataLoadError, NonFiniteLossError
 from .logging import TrainLogger
-from .setup import (
-    CheckpointWriteError,
-    DataLoadError,
-    NonFiniteLossError,
-    TrainError,
-    apply_freeze,
-    adopt_dataset_conventions,
-    load_pretrained_spec,
-    pretrained_spec,
-    build_dataset,
-    count_parameters,
-    fsdp_units_present,
-    prepare_for_training,
-    resolve_frozen_dtype,
-    lacking_stats,
-    make_accelerator,
-    make_optimizer,
-    make_scheduler,
-    needed_stats,
-    open_dataset,
-    pretrained_features,
-)
-
-FINAL_DIR = "final"
-BASE_DIR = "base"  # LoRA runs without an external base: the frozen weights the adapters refer to
+from .trainer_setup import FINAL_DIR, TrainerSetup
 
 
 @dataclass
@@ -89,16 +63,6 @@ class TrainResult:
         return asdict(self)
 
 
-def _same_stats(a: dict, b: dict) -> bool:
-    """Equal as the policy uses them (float32; the policy saves float32-rounded values)."""
-    for key, entry in b.items():
-        for name, value in entry.items():
-            other = a.get(key, {}).get(name)
-            if other is None or not np.array_equal(np.asarray(other, np.float32), np.asarray(value, np.float32)):
-                return False
-    return True
-
-
 def weights_digest(module: torch.nn.Module) -> str:
     """sha256 over every parameter's bytes, in name order (identical weights <=> identical digest)."""
     h = hashlib.sha256()
@@ -108,7 +72,7 @@ def weights_digest(module: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-class Trainer:
+class Trainer(TrainerSetup):
     """``Trainer(config, resume=False).train()``; ``resume``: True (latest checkpoint of the run
     directory), a checkpoint directory, or a run directory. ``dataset`` / ``stats`` replace the
     configured dataset (any torch Dataset yielding the keys of docs/CONTRACTS.md)."""
@@ -124,234 +88,6 @@ class Trainer:
         self.policy = None
         self.last_loss: float | None = None
         self.last_checkpoint: Path | None = None
-
-    # ------------------------------------------------------------------------------------------
-    # setup: everything that can fail on bad input fails here, before the first step
-    # ------------------------------------------------------------------------------------------
-    def setup(self) -> Trainer:
-        if self._ready:
-            return self
-        cfg = self.cfg
-        if cfg.num_threads:
-            torch.set_num_threads(cfg.num_threads)
-        self.accelerator, self.precision = make_accelerator(cfg)
-        acc = self.accelerator
-        self.rank, self.world_size, self.is_main = acc.process_index, acc.num_processes, acc.is_main_process
-        self.fsdp = acc.distributed_type.name == "FSDP"
-        # accelerate shards on GPUs only; on CPU processes the trainer applies FSDP2 itself (train/fsdp.py)
-        self.own_fsdp = cfg.distributed.strategy == "fsdp" and not self.fsdp and self.world_size > 1
-        self.fsdp = self.fsdp or self.own_fsdp
-        self.shards: dict[str, Any] | None = None
-        try:
-            self.per_device_batch = cfg.per_device_batch(self.world_size)
-        except ValueError as e:
-            raise TrainError(str(e)) from e
-        self.run_dir = cfg.run_dir()
-        try:  # every rank picks the same checkpoint (the newest whose checksums hold); rank 0 moves damaged ones aside
-            resume_from, notes, damaged = ckpt_io.select_resume(self.resume, self.run_dir)
-        except (FileNotFoundError, ValueError) as e:
-            raise TrainError(str(e)) from e
-        if self.is_main:
-            for note in notes:
-                warnings.warn(note)
-        if self.resume is True and resume_from is None and self.is_main:
-            warnings.warn(f"--resume: {self.run_dir} has no checkpoint yet; starting from step 0")
-        if resume_from is None and ckpt_io.list_checkpoints(self.run_dir) and not cfg.overwrite:
-            raise TrainError(f"{self.run_dir} already has checkpoints; pass --resume to continue that run, "
-                             "overwrite=true to start it over, or choose another output_dir")
-        acc.wait_for_everyone()
-        if self.is_main:
-            ckpt_io.set_aside(damaged)
-        if self.is_main:
-            if resume_from is None and cfg.overwrite:
-                for sub in (ckpt_io.CHECKPOINTS_DIR, FINAL_DIR, BASE_DIR, "tensorboard", "rank_logs"):
-                    shutil.rmtree(self.run_dir / sub, ignore_errors=True)
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            ckpt_io.clean_stale(self.run_dir)
-        acc.wait_for_everyone()
-
-        # --- policy config, data, stats ----------------------------------------------------
-        # cameras and state / action dims come from the dataset unless `policy.*` sets them (data/features.py)
-        meta, self.notices = open_dataset(cfg) if self._dataset_arg is None else (None, [])
-        taken: dict[str, Any] = {}
-        pretrained = None  # a policy built from released weights (init_from="pi0:..." / "paligemma:...")
-        if resume_from is not None and (resume_from / "config.json").is_file():
-            from ..config import ContextVLAConfig
-
-            self.policy_config = ContextVLAConfig.from_json(resume_from / "config.json")  # what the run trained
-        elif cfg.init_from and pretrained_spec(cfg.init_from) is not None:
-            low = resolve_frozen_dtype(cfg.frozen_dtype, self.precision) == "bfloat16"
-            pretrained = load_pretrained_spec(cfg.init_from, cfg, dtype=None if low else "float32")  # cast below
-            taken = pretrained_features(pretrained.config, meta, cfg) if meta is not None else {}
-            self.policy_config = pretrained.config.replace(**taken) if taken else pretrained.config
-        else:
-            try:
-                self.policy_config = cfg.policy_config(meta)
-                taken = cfg.dataset_features(meta) if meta is not None else {}
-            except ConfigError as e:
-                raise TrainError(str(e)) from e
-        if taken:
-            self.notices.insert(0, f"policy features from the dataset: {describe_features(taken)} "
-                                   "(set policy.<field> to override)")
-        if self._dataset_arg is not None:
-            self.dataset, stats = self._dataset_arg, self._stats_arg
-            if stats is None:
-                stats = getattr(self._dataset_arg, "stats", None)
-        else:
-            episodes, notes = faults.verify_for_run(cfg, meta, self.policy_config)  # cheap check, model not built yet
-            self.notices += notes
-            self.dataset, stats = build_dataset(cfg, self.policy_config, self._stats_arg, meta, episodes=episodes)
-        self.policy_config = adopt_dataset_conventions(self.policy_config, self.dataset)
-        if resume_from is not None and (resume_from / "stats.json").is_file():
-            saved = json.loads((resume_from / "stats.json").read_text())  # the stats the run trained with
-            if stats is not None and not _same_stats(stats, saved) and self.is_main:
-                warnings.warn(f"resuming with the normalization stats saved in {resume_from}; they differ from "
-                              "the dataset's current stats")
-            stats = {**(stats or {}), **saved}
-        lacking = lacking_stats(stats or {}, needed_stats(self.policy_config))
-        if lacking:
-            raise TrainError(f"normalization stats lack {lacking} (policy normalization "
-                             f"{self.policy_config.normalization}); pass stats or use 'identity' for that feature")
-        try:
-            self.sampler = ShardedBatchSampler(len(self.dataset), self.per_device_batch, self.world_size, self.rank,
-                                               seed=cfg.seed, shuffle=cfg.dataset.shuffle)
-        except ValueError as e:
-            raise TrainError(str(e)) from e
-
-        # --- the policy ------------------------------------------------------------------------
-        from .. import adapters
-        from ..policy import ContextVLAPolicy
-
-        torch.manual_seed(mix_seed(cfg.seed, 0x1417))  # same initialization on every rank
-        lora_resume = resume_from is not None and adapters.is_adapter_dir(resume_from)
-        try:
-            if lora_resume:  # the base rebuilt from its reference and checked, the trained tensors loaded
-                policy = self._load_lora_checkpoint(resume_from)
-            elif pretrained is not None:
-                policy = pretrained
-                policy.config = self.policy_config  # the same config plus the dataset's conventions (metadata)
-                if stats:
-                    policy.set_stats(stats)  # normalize with the fine-tuning dataset's statistics
-            else:
-                policy = ContextVLAPolicy(self.policy_config, stats,
-                                          load_backbone_weights=not (cfg.init_from or resume_from))
-        except (ValueError, OSError) as e:
-            raise TrainError(f"cannot build the policy: {e}") from e
-        if cfg.init_from and resume_from is None and pretrained is None:
-            try:
-                ckpt_io.load_weights(policy, Path(cfg.init_from))
-            except (OSError, RuntimeError) as e:
-                raise TrainError(f"init_from={cfg.init_from!r}: cannot load its weights into this policy: {e}") from e
-        if resume_from is not None and not lora_resume:
-            if cfg.lora.enabled:
-                raise TrainError(f"lora.enabled, but {resume_from} is a full checkpoint (no adapter_config.json): "
-                                 "it was trained without LoRA")
-            ckpt_io.load_weights(policy, resume_from)
-        prepared = prepare_for_training(policy, cfg, self.precision)
-        self.frozen, self.lora_params = prepared["frozen"], prepared["lora"]
-        self.adapter_meta = None
-        if cfg.lora.enabled:
-            self.adapter_meta = (adapters.read_meta(resume_from) if lora_resume
-                                 else self._new_adapter_meta(policy, prepared["frozen_dtype"]))
-        self.param_counts = count_parameters(policy)
-        self.tied = frozenset(ckpt_io.tied_duplicates(policy))
-        self.ema = EMA(policy, cfg.ema.decay, cfg.ema.warmup) if cfg.ema.enabled else None
-        units = fsdp_units_present(policy, cfg.distributed.fsdp_wrap) if self.fsdp else []
-        if self.own_fsdp:
-            from . import fsdp
-
-            self.shards = fsdp.shard(policy, units)  # before the optimizer: it must hold the sharded parameters
-            self.model, self.policy = policy, policy
-            self.optimizer = acc.prepare_optimizer(make_optimizer(policy, cfg))
-        else:
-            optimizer = make_optimizer(policy, cfg)
-            if self.fsdp:
-                acc.state.fsdp_plugin.transformer_cls_names_to_wrap = units
-            self.model, self.optimizer = acc.prepare(policy, optimizer)
-            self.policy = acc.unwrap_model(self.model)
-        if self.ema is not None:
-            self.ema.shadow = {k: v.to(acc.device) for k, v in self.ema.shadow.items()}
-        self.scheduler = make_scheduler(self.optimizer.optimizer, cfg)
-        self.start_step, self.data_position = 0, 0
-        if resume_from is not None:
-            self._restore(resume_from)
-        self.resumed_from = resume_from
-        self._ready = True
-        return self
-
-    # ------------------------------------------------------------------------------------------
-    # LoRA: adapter checkpoints refer to a base; a run without an external one keeps its own
-    # ------------------------------------------------------------------------------------------
-    def _load_lora_checkpoint(self, ckpt: Path):
-        from .. import adapters
-
-        if not self.cfg.lora.enabled:
-            raise TrainError(f"{ckpt} is a LoRA adapter checkpoint but lora.enabled is false in this config")
-        saved = adapters.read_meta(ckpt)["lora"]
-        if saved != self.cfg.lora.parts():
-            raise TrainError(f"lora settings {self.cfg.lora.parts()} differ from those {ckpt} was trained with {saved}")
-        policy = adapters.load_adapter_dir(ckpt, for_training=True)
-        policy.config = self.policy_config
-        return policy
-
-    def _new_adapter_meta(self, policy, frozen_dtype: str) -> dict[str, Any]:
-        """The base reference of a fresh LoRA run: the released pi0 checkpoint or contextvla
-        directory it starts from, else ``<run>/base`` (written now: random or PaliGemma-only starts
-        cannot be rebuilt from a name); with the digest of the frozen weights."""
-        from .. import adapters
-
-        cfg = self.cfg
-        spec = pretrained_spec(cfg.init_from) if cfg.init_from else None
-        if spec is not None and spec[0] == "pi0":
-            base = {"kind": "pi0", "source": spec[1]}
-        elif cfg.init_from and spec is None:
-            base = {"kind": "dir", "source": str(Path(cfg.init_from).resolve())}
-        else:
-            base = {"kind": "dir", "source": str((self.run_dir / BASE_DIR).resolve())}
-            if self.is_main:
-                tmp = self.run_dir / f".tmp-{BASE_DIR}"
-                shutil.rmtree(tmp, ignore_errors=True)
-                adapters.save_base_dir(policy, tmp)
-                shutil.rmtree(self.run_dir / BASE_DIR, ignore_errors=True)
-                os.rename(tmp, self.run_dir / BASE_DIR)
-            self.accelerator.wait_for_everyone()
-        trained = {n for n, p in policy.named_parameters() if p.requires_grad}
-        base["digest"] = adapters.base_digest(policy, trained)
-        return adapters.adapter_meta(cfg.lora.parts(), base, frozen_dtype)
-
-    def _restore(self, ckpt: Path) -> None:
-        cfg = self.cfg
-        state = ckpt_io.load_training_state(ckpt)
-        self.start_step = int(state["step"])
-        saved_global = int(state["per_device_batch"]) * int(state["world_size"])
-        new_global = self.per_device_batch * self.world_size
-        self.data_position = int(state["data_position"])
-        if saved_global != new_global:  # keep the number of samples seen; the order changes at the seams
-            if self.is_main:
-                warnings.warn(f"resuming with {new_global} samples per micro-batch instead of {saved_global}: "
-                              "the run continues but is not an exact continuation")
-            self.data_position = self.data_position * saved_global // new_global
-        if int(state.get("batch_size", cfg.batch_size)) != cfg.batch_size and self.is_main:
-            warnings.warn(f"batch_size changed from {state['batch_size']} to {cfg.batch_size} on resume")
-        if self.own_fsdp:
-            from . import fsdp
-
-            fsdp.load_local_optimizer_state(self.optimizer.optimizer, ckpt_io.load_optimizer_shard(ckpt, self.rank))
-        elif self.fsdp:
-            self.optimizer.optimizer.load_state_dict(ckpt_io.load_optimizer_shard(ckpt, self.rank))
-        else:
-            self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        if self.ema is not None:
-            ema_state = ckpt_io.load_ema(ckpt)
-            if ema_state is None:
-                warnings.warn(f"{ckpt} has no EMA weights; the EMA restarts from the current weights")
-            else:
-                self.ema.load_state_dict({k: v.to(self.accelerator.device) for k, v in ema_state.items()},
-                                         state.get("ema_num_updates", 0))
-        rng = ckpt_io.load_rng(ckpt, self.rank)
-        if rng is not None:
-            ckpt_io.set_rng_state(rng)
 
     # ------------------------------------------------------------------------------------------
     # one optimizer step
