@@ -42,7 +42,8 @@ def plan(dry: bool) -> dict:
     if dry:  # the same calls at tiny dimensions on the CPU: the script cannot rot unnoticed
         return {"device": "cpu", "preset": "tiny", "frames": 4,
                 "latency": dict(reps=1, warmup=0, phase_reps=1),
-                "train": dict(batch=[2], steps=1, warmup=0, max_predicted_gb=None, rows=["full", "contextvla-n2", "mem"]),
+                "train": dict(batch=[2], steps=1, warmup=0, max_predicted_gb=None,
+                              rows=["full", "contextvla-n2", "mem"]),
                 "demo": dict(steps=3, overrides=["batch_size=4", "device=cpu"]), "fsdp": dict(procs=2, device="cpu")}
     return {"device": "cuda", "preset": "pi0", "frames": 8,
             "latency": dict(reps=20, warmup=3, phase_reps=5),
@@ -94,19 +95,20 @@ def main(argv: list[str] | None = None) -> int:
         from contextvla.bench import latency as lat
 
         res = lat.run_latency(cfg["preset"], frames=cfg["frames"], views=2, device=cfg["device"],
-                              dtype="bfloat16" if cfg["device"] == "cuda" else "float32", threads=None, **cfg["latency"])
+                              dtype="bfloat16" if cfg["device"] == "cuda" else "float32", threads=None,
+                              **cfg["latency"])
         print(lat.format_table(res), flush=True)
         return res
 
     def train():
-        from contextvla.bench import train_step
+        from contextvla.bench import train_report, train_step
 
         t = cfg["train"]
         res = train_step.run_train(cfg["preset"], frames=cfg["frames"], views=2, batch=t["batch"], steps=t["steps"],
                                    warmup=t["warmup"], threads=None, device=cfg["device"], dtype="bfloat16",
                                    compress_layers=[2], rows=t["rows"], regimes=REGIMES,
                                    checkpointing=[False, True], timing="sweep", max_predicted_gb=t["max_predicted_gb"])
-        print(train_step.format_table(res), flush=True)
+        print(train_report.format_table(res), flush=True)
         return res
 
     def demo():

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from contextvla.bench import latency, train_step
+from contextvla.bench import latency, train_report, train_step
 from contextvla.cli import main
 
 
@@ -128,7 +128,8 @@ def test_flops_are_counted_on_the_meta_device(tmp_path, capsys):
     res = json.loads(out.read_text())
     calls, train = res["calls"], res["train"]
     assert set(calls) == {"single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache"}
-    assert calls["full"]["flops"] > calls["contextvla"]["flops"] > calls["contextvla+cache"]["flops"] > calls["single"]["flops"]
+    cost = {k: v["flops"] for k, v in calls.items()}
+    assert cost["full"] > cost["contextvla"] > cost["contextvla+cache"] > cost["single"]
     # mem's critical path adds only the current frame's attention to the cached keys of its patches
     assert calls["single"]["flops"] < calls["mem+cache"]["flops"] < calls["mem"]["flops"]
     assert calls["mem+cache"]["prepared_flops"] > 0 and calls["mem+cache"]["cache_bytes"] > 0
@@ -151,8 +152,9 @@ def test_train_bench_regimes_checkpointing_and_the_memory_model():
     pytest.importorskip("peft")
     res = train_step.run_train("tiny", frames=2, batch=[1, 2], steps=1, warmup=0, compress_layers=[2],
                                regimes=["lora", "expert-only"], checkpointing=[False, True], isolate=False,
-                               count_saved=True, dtype="bfloat16", rows=["lora/full", "lora/contextvla-n2",
-                                                                         "lora/contextvla-n2+ckpt", "expert-only/full/b2"],
+                               count_saved=True, dtype="bfloat16",
+                               rows=["lora/full", "lora/contextvla-n2", "lora/contextvla-n2+ckpt",
+                                     "expert-only/full/b2"],
                                log=None)
     assert set(res["rows"]) == {"lora/full/b1", "lora/full/b2", "lora/contextvla-n2/b1", "lora/contextvla-n2/b2",
                                 "lora/contextvla-n2+ckpt/b1", "lora/contextvla-n2+ckpt/b2", "expert-only/full/b2"}
@@ -165,8 +167,9 @@ def test_train_bench_regimes_checkpointing_and_the_memory_model():
             assert row["saved_in_forward_mb"] == pytest.approx(row["model_saved_in_forward_mb"], rel=0.05), name
     assert res["rows"]["lora/contextvla-n2+ckpt/b1"]["saved_in_forward_mb"] < res["rows"]["lora/contextvla-n2/b1"][
         "saved_in_forward_mb"]
-    assert "lora/contextvla-n2/b1" in res["ratios"] and "lora/contextvla-n2/b1: n2_speedup_vs_full >= 3" in res["targets"]
-    assert "lora" in train_step.format_table(res)
+    assert "lora/contextvla-n2/b1" in res["ratios"]
+    assert "lora/contextvla-n2/b1: n2_speedup_vs_full >= 3" in res["targets"]
+    assert "lora" in train_report.format_table(res)
     skipped = train_step.run_train("tiny", frames=2, batch=1, steps=1, warmup=0, regimes=["lora"], rows=["lora/full"],
                                    dtype="bfloat16", max_predicted_gb=1e-6, log=None)
     assert not skipped["rows"] and "predicts" in skipped["skipped"]["lora/full"]
@@ -180,7 +183,7 @@ def test_bench_memory_table_comparison_and_plot(tmp_path):
     res = train_step.run_train("tiny", frames=4, batch=1, steps=1, warmup=0, compress_layers=[2], regimes=["lora"],
                                checkpointing=[False], rows=["full", "contextvla-n2"], isolate=False, count_saved=True,
                                dtype="bfloat16", log=None)
-    train_step.write_outputs(res, measured)
+    train_report.write_outputs(res, measured)
     out = tmp_path / "mem.json"
     assert main(["bench", "memory", "--preset", "tiny", "--frames", "4", "--measured", str(measured),
                  "--out", str(out)]) == 0

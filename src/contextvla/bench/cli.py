@@ -2,7 +2,8 @@
 
 Examples::
 
-    contextvla bench latency --preset cpu-small --frames 8 --views 2 --reps 20 --threads 2 --out outputs/bench/latency.json
+    contextvla bench latency --preset cpu-small --frames 8 --views 2 --reps 20 --threads 2 \
+        --out outputs/bench/latency.json
     contextvla bench latency --preset pi0 --device cuda --dtype bfloat16 --out outputs/bench/latency-pi0.json
     contextvla bench train --preset cpu-small --batch 8 --out outputs/bench/train.json
     contextvla bench data --workers 2 --out outputs/bench/data.json
@@ -20,7 +21,8 @@ from pathlib import Path
 
 
 def _common(p: argparse.ArgumentParser, out: str) -> None:
-    p.add_argument("--preset", default="cpu-small", help="config preset: tiny, small (= cpu-small), pi0 (default cpu-small)")
+    p.add_argument("--preset", default="cpu-small",
+                   help="config preset: tiny, small (= cpu-small), pi0 (default cpu-small)")
     p.add_argument("--frames", type=int, default=8, help="frames per window, current included (default 8)")
     p.add_argument("--views", type=int, default=2, help="camera views per frame (default 2)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2; 0 = leave torch's default)")
@@ -36,8 +38,9 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bench_command", metavar="BENCH")
-    lat = sub.add_parser("latency", help="milliseconds per policy call: single / full / contextvla / contextvla+cache / "
-                                         "mem / mem+cache",
+    lat = sub.add_parser("latency",
+                         help="milliseconds per policy call: single / full / contextvla / contextvla+cache / "
+                              "mem / mem+cache",
                          description="Median and p90 ms per policy call (same process, same weights).")
     _common(lat, "outputs/bench/latency.json")
     lat.add_argument("--reps", type=int, default=20, help="timed calls per row (default 20)")
@@ -49,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="prepare the cached past in the worker thread (default: inline between calls)")
     lat.add_argument("--extra-rows", default="", help="comma-separated optional rows: full+cache, drop")
     lat.add_argument("--no-phases", action="store_true", help="skip the per-phase breakdown")
-    lat.add_argument("--phase-reps", type=int, default=None, help="reps of the phase breakdown (default max(5, reps/2))")
+    lat.add_argument("--phase-reps", type=int, default=None,
+                     help="reps of the phase breakdown (default max(5, reps/2))")
 
     tr = sub.add_parser("train", help="training step time and peak memory: single / full / contextvla n=1,2,4 / mem",
                         description="Median step time (forward + backward + AdamW) and peak memory (one "
@@ -70,8 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tr.add_argument("--in-process", action="store_true",
                     help="measure memory in this process too (faster; peak memory is then approximate)")
     tr.add_argument("--regimes", default=None,
-                    help="comma-separated fine-tuning regimes crossed with the rows: full-ft, lora, lora-frozen-vision, "
-                         "expert-only (prepared as `contextvla train` prepares them; default: a full fine-tune)")
+                    help="comma-separated fine-tuning regimes crossed with the rows: full-ft, lora, "
+                         "lora-frozen-vision, expert-only (prepared as `contextvla train` prepares them; "
+                         "default: a full fine-tune)")
     tr.add_argument("--checkpointing", default="off", help="gradient checkpointing: off, on, or off,on (default off)")
     tr.add_argument("--count-saved", action="store_true",
                     help="also count the bytes autograd saves in the last step's forward (checks the memory model)")
@@ -85,7 +90,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     me.add_argument("--preset", default="pi0", help="policy preset (default pi0)")
     me.add_argument("--frames", type=int, default=8, help="frames of the multi-frame rows (default 8)")
     me.add_argument("--views", type=int, default=2, help="camera views (default 2)")
-    me.add_argument("--budget-gb", type=float, default=22.0, help="GPU memory budget for the largest batch (default 22)")
+    me.add_argument("--budget-gb", type=float, default=22.0,
+                    help="GPU memory budget for the largest batch (default 22)")
     me.add_argument("--measured", nargs="*", default=[], help="`bench train` JSON files to compare with the model")
     me.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override (as for bench latency)")
@@ -206,7 +212,7 @@ def _latency(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from . import train_step
+    from . import train_report, train_step
 
     ckpt = {"off": False, "on": True}
     bad = [c for c in _csv(args.checkpointing) if c not in ckpt]
@@ -220,8 +226,8 @@ def _train(args: argparse.Namespace) -> int:
         checkpointing=[ckpt[c] for c in _csv(args.checkpointing)], timing=args.timing, isolate=not args.in_process,
         memory_steps=args.memory_steps, count_saved=args.count_saved, max_predicted_gb=args.max_predicted_gb,
         seed=args.seed, overrides=parse_overrides(args.overrides))
-    print(train_step.format_table(result))
-    out, png = train_step.write_outputs(result, args.out)
+    print(train_report.format_table(result))
+    out, png = train_report.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
     return 0
 

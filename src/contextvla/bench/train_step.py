@@ -33,14 +33,14 @@ import resource
 import subprocess
 import sys
 import time
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import torch
 
-from .common import bar_chart, bench_config, machine_info, summarize, sync
+from .common import bench_config, machine_info, summarize, sync
 from .live_memory import LiveTensorPeak, resident_bytes, resident_tensors
 from .memory_model import REGIMES, SavedTensors, Setup, estimate
+from .train_report import add_ratios
 
 MARK = "CONTEXTVLA_TRAIN_RESULT "
 
@@ -277,8 +277,9 @@ def measure_interleaved(specs: Sequence[dict[str, Any]], steps: int, warmup: int
     built = {s["name"]: (s, *_setup(s)) for s in specs}
     times: dict[str, list[float]] = {k: [] for k in built}
     for i in range(warmup + steps):
-        for name, (spec, cfg, policy, batch, opt) in built.items():
-            ms, _ = _step(policy, batch, opt, spec.get("device", "cpu"), _precision(spec.get("dtype", "float32")) == "bf16")
+        for name, (spec, _cfg, policy, batch, opt) in built.items():
+            bf16 = _precision(spec.get("dtype", "float32")) == "bf16"
+            ms, _ = _step(policy, batch, opt, spec.get("device", "cpu"), bf16)
             if i >= warmup:
                 times[name].append(ms)
     return {name: dict(summarize(times[name]), **_describe(spec, cfg, policy), timing="interleaved")
@@ -384,8 +385,9 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
     batches = [int(batch)] if isinstance(batch, int) else [int(b) for b in batch]
     num_layers = bench_config(preset, **(overrides or {})).num_layers
     result: dict[str, Any] = {
-        "benchmark": "train", "preset": preset, "frames": frames, "views": views, "batch": batches[0] if len(batches) == 1
-        else batches, "steps": steps, "warmup": warmup, "threads": threads, "device": device, "dtype": dtype,
+        "benchmark": "train", "preset": preset, "frames": frames, "views": views,
+        "batch": batches[0] if len(batches) == 1 else batches, "steps": steps, "warmup": warmup,
+        "threads": threads, "device": device, "dtype": dtype,
         "head": head, "timing": timing, "memory_isolated": isolate, "regimes": list(regimes) if regimes else None,
         "checkpointing": [bool(c) for c in checkpointing], "overrides": overrides or {},
         "machine": machine_info(device), "rows": {}, "skipped": {},
@@ -415,13 +417,14 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
                                    views=views, head=head, compress_layer=n, **(overrides or {}))
                 gb = predicted(spec, cfg).get("model_peak_mb", 0.0) / 1024
                 if gb > max_predicted_gb:
-                    result["skipped"][name] = f"the memory model predicts {gb:.1f} GB > --max-predicted-gb {max_predicted_gb}"
+                    result["skipped"][name] = (f"the memory model predicts {gb:.1f} GB > --max-predicted-gb "
+                                               f"{max_predicted_gb}")
                     continue
             specs.append(spec)
     if timing == "sweep":
         result["rows"] = measure_sweep(specs, log)
         result["memory_isolated"] = False
-        _ratios(result)
+        add_ratios(result)
         return result
     timed = {}
     if timing == "interleaved" and specs:
@@ -442,80 +445,8 @@ def run_train(preset: str = "cpu-small", *, frames: int = 8, views: int = 2, bat
             row = {**{k: v for k, v in row.items() if k not in timed[spec["name"]]}, **timed[spec["name"]]}
         result["rows"][spec["name"]] = row
     result["rows"] = {k: v for k, v in result["rows"].items() if v}
-    _ratios(result)
+    add_ratios(result)
     return result
-
-
-def _ratios(result: dict[str, Any]) -> None:
-    """Speed and memory of every row against the ``full`` row of the same regime / checkpointing / batch."""
-    mem_key = "cuda_delta_mb" if result["device"].startswith("cuda") else "rss_delta_mb"
-    rows = result["rows"]
-    ratios, targets = {}, {}
-    for name, r in rows.items():
-        parts = name.split("/")
-        mode_part = parts[1] if len(parts) > 1 else parts[0]
-        base = mode_part.split("+")[0]
-        full_name = name.replace(base, "full", 1)
-        ref = rows.get(full_name)
-        if ref is None or not r.get("median_ms"):
-            continue
-        ratios[name] = {"speedup_vs_full": ref["median_ms"] / r["median_ms"]}
-        if ref.get(mem_key) and r.get(mem_key):
-            ratios[name]["memory_vs_full"] = r[mem_key] / ref[mem_key]
-        if ref.get("tensor_step_peak_mb") and r.get("tensor_step_peak_mb"):
-            ratios[name]["tensor_memory_vs_full"] = r["tensor_step_peak_mb"] / ref["tensor_step_peak_mb"]
-        if base == "contextvla-n2":
-            key = "n2_speedup_vs_full >= 3" if name == "contextvla-n2" else f"{name}: n2_speedup_vs_full >= 3"
-            targets[key] = {"value": ratios[name]["speedup_vs_full"],
-                                                        "met": ratios[name]["speedup_vs_full"] >= 3.0}
-    if ratios:
-        result["ratios"] = ratios
-    if targets:
-        result["targets"] = targets
-
-
-def format_table(result: dict[str, Any]) -> str:
-    cuda = result["device"].startswith("cuda")
-    mem = "cuda_delta_mb" if cuda else "rss_delta_mb"
-    peak = "cuda_peak_mb" if cuda else "peak_rss_mb"
-    width = max([16] + [len(n) for n in result["rows"]])
-    lines = [f"training step (zero_grad + forward + backward + AdamW): preset {result['preset']}, {result['frames']} "
-             f"frames x {result['views']} views, batch {result['batch']}, {result['device']} {result['dtype']}, "
-             f"{result['threads']} threads, median of {result['steps']} ({result['timing']})",
-             f"  {'row':<{width}} {'median ms':>10} {'vs full':>8} {'peak MB':>9} {'delta MB':>9} {'tensor MB':>9} "
-             f"{'model MB':>9} {'saved MB':>9} {'model saved':>11}"]
-    for name, r in result["rows"].items():
-        sp = result.get("ratios", {}).get(name, {}).get("speedup_vs_full")
-
-        def num(key: str, fmt: str = ".0f") -> str:
-            return "" if r.get(key) is None else format(r[key], fmt)
-
-        lines.append(f"  {name:<{width}} {num('median_ms', '.1f'):>10} {'' if sp is None else f'{sp:.2f}x':>8} "
-                     f"{num(peak):>9} {num(mem):>9} {num('tensor_peak_mb'):>9} {num('model_peak_mb'):>9} "
-                     f"{num('saved_in_forward_mb'):>9} "
-                     f"{num('model_saved_in_forward_mb'):>11}")
-    for name, why in result["skipped"].items():
-        lines.append(f"  {name:<{width}} skipped: {why}")
-    for name, t in result.get("targets", {}).items():
-        lines.append(f"  target {name}: {t['value']:.2f} ({'met' if t['met'] else 'MISSED'})")
-    return "\n".join(lines)
-
-
-def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path | None]:
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    if not result["rows"]:
-        return out, None
-    cuda = result["device"].startswith("cuda")
-    mem = "cuda_delta_mb" if cuda else "rss_delta_mb"
-    names = list(result["rows"])
-    png = bar_chart(out.with_suffix(".png"), f"train step, {result['preset']} batch {result['batch']} "
-                    f"({result['device']} {result['dtype']}); median", names,
-                    [result["rows"][k]["median_ms"] for k in names],
-                    second={"title": "peak memory increase during training", "ylabel": "MB",
-                            "values": [result["rows"][k].get(mem) for k in names]})
-    return out, png
 
 
 def _main(argv: list[str] | None = None) -> int:
