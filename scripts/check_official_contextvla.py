@@ -2,7 +2,8 @@
 and ``contextvla`` (``qwen2_5_vl`` backbone, ``contextvla`` mode, FAST head) on the same weights and the same
 8-frame x 3-view input at tiny Qwen dims, and measure where they differ.
 
-    python scripts/check_official_contextvla.py [--side DIR]  # default $CONTEXTVLA_OFFICIAL_ENV or .side/contextvla-official [--json out.json]
+    python scripts/check_official_contextvla.py [--side DIR] [--json out.json]
+    # --side: default $CONTEXTVLA_OFFICIAL_ENV or .side/contextvla-official
 
 Prints ONE line: the max |diff| of the logits at the FAST positions when the official forward is run on our
 token sequence with our position policy (``aligned``; exit 1 above ``--tol``), then the max |diff| each
@@ -225,7 +226,8 @@ def main() -> int:
     rest = ", ".join(f"{k} {v:.3g}" for k, v in diffs.items() if k not in ("aligned", "official"))
     passed = aligned <= args.tol and ok_checks
     print(f"official ContextVLA {commit} (transformers {side['transformers']}, sdpa) vs contextvla (qwen2_5_vl, "
-          f"contextvla, fp32, tiny, 8 frames x 3 views): aligned max|diff| {aligned:.3g} (tol {args.tol:g}, logits up to "
+          f"contextvla, fp32, tiny, 8 frames x 3 views): aligned max|diff| {aligned:.3g} (tol {args.tol:g}, "
+          f"logits up to "
           f"{scale:.3g}) {'PASS' if passed else 'FAIL'}; each official rule alone: {rest} "
           f"(context at start vs template {diffs_vs_template:.3g}); official procedure {diffs['official']:.3g}"
           + ("" if ok_checks else f"; side checks failed: {checks}"))

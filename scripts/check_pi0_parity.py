@@ -44,8 +44,8 @@ CUDA build from PyPI, ~5 GB, it runs on the CPU)::
 ``pip`` then warns that lerobot 0.6.1 asks for torch<2.12 and torchvision<0.27: its pi0 code runs
 on 2.13. If a machine-wide pip constraint file blocks these versions, run the installs with
 ``PIP_CONSTRAINT=`` (or ``pip --isolated``). ``--lerobot-env`` (default ``$CONTEXTVLA_LEROBOT_ENV``,
-else ``.side/lerobot061`` in the repository: ``contextvla.side_envs``) names the environment; ``tests/test_pi0_parity.py`` runs this
-script when it exists and skips otherwise.
+else ``.side/lerobot061`` in the repository: ``contextvla.side_envs``) names the environment;
+``tests/test_pi0_parity.py`` runs this script when it exists and skips otherwise.
 """
 
 from __future__ import annotations
@@ -215,7 +215,8 @@ def mode_rules(ckpt: Path, info: dict, ref: dict) -> dict[str, float]:
         cv = dict(mode="contextvla", compress_layer=info["dims"]["depth"] // 2)
         padded = load(ckpt, info, num_frames=4, **cv).predict_action_chunk(
             raw_batch(ref, info, False, frames=4, pad_history=True), noise=noise.clone())
-        one = load(ckpt, info, num_frames=1, **cv).predict_action_chunk(raw_batch(ref, info, False), noise=noise.clone())
+        one = load(ckpt, info, num_frames=1, **cv).predict_action_chunk(raw_batch(ref, info, False),
+                                                                        noise=noise.clone())
         full = load(ckpt, info, mode="full", num_frames=1).predict_action_chunk(raw_batch(ref, info, False),
                                                                                 noise=noise.clone())
     out["contextvla padded vs 1 frame"] = maxdiff(padded, one)
@@ -268,7 +269,8 @@ def main() -> int:
         r["bf16 actions"] = maxdiff(b_actions, ref["actions_bf16"])
         r["bf16 loss"] = maxdiff(b_loss, lerobot_loss(ref["losses_bf16"], info))
         r["lerobot bf16 vs fp32 actions"] = maxdiff(ref["actions_bf16"], ref["actions_fp32"])
-        r["lerobot bf16 vs fp32 loss"] = maxdiff(lerobot_loss(ref["losses_bf16"], info), lerobot_loss(ref["losses_fp32"], info))
+        r["lerobot bf16 vs fp32 loss"] = maxdiff(lerobot_loss(ref["losses_bf16"], info),
+                                                 lerobot_loss(ref["losses_fp32"], info))
         if dtypes != n_params:
             fails.append("bf16 dtypes")
         if not r["bf16 actions"] <= BF16_REL * float(ref["actions_fp32"].abs().max()):
@@ -288,7 +290,8 @@ def main() -> int:
 
         if args.json is not None:
             args.json.write_text(json.dumps({
-                "diffs": r, "rules": rules, "prompt_ids_equal": [tokens, n_tasks], "bf16_dtypes_equal": [dtypes, n_params],
+                "diffs": r, "rules": rules, "prompt_ids_equal": [tokens, n_tasks],
+                "bf16_dtypes_equal": [dtypes, n_params],
                 "real_keys": len(info["real_keys"]), "one_to_one": one_to_one, "fixture_equal": fixture_ok,
                 "load_report": {"ignored": policy.load_report.ignored, "notes": policy.load_report.notes,
                                 "stats_source": policy.load_report.stats_source},
@@ -297,7 +300,8 @@ def main() -> int:
         print(f"pi0 parity vs lerobot {v['lerobot']} (transformers {v['transformers']}), max|diff|: "
               f"fp32 single actions {r['actions']:.1e} loss {r['loss']:.1e} end-to-end {r['end-to-end']:.1e} | "
               f"bf16 actions {r['bf16 actions']:.1e} loss {r['bf16 loss']:.1e} (lerobot's own bf16 vs fp32: "
-              f"{r['lerobot bf16 vs fp32 actions']:.1e}, {r['lerobot bf16 vs fp32 loss']:.1e}), dtypes {dtypes}/{n_params} | "
+              f"{r['lerobot bf16 vs fp32 actions']:.1e}, {r['lerobot bf16 vs fp32 loss']:.1e}), "
+              f"dtypes {dtypes}/{n_params} | "
               f"prompt ids {tokens}/{n_tasks} equal | resize_with_pad {r['resize']:.1e} | "
               f"{len(info['real_keys'])} real-dims keys {'one-to-one' if one_to_one else 'NOT one-to-one'}, "
               f"fixture {'equal' if fixture_ok else 'DIFFERS'} | contextvla padded history vs 1 frame "

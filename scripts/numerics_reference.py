@@ -101,7 +101,8 @@ def batch_for(cfg, seed: int = 0) -> dict[str, Any]:
         pad[1, 0] = True
         batch[f"observation.images.{c}_is_pad"] = pad
     batch["observation.state"] = torch.randn(BATCH, cfg.state_dim, generator=g)
-    smooth = torch.tensor(smooth_action_chunks(BATCH, cfg.action_horizon, cfg.action_dim, seed + 1), dtype=torch.float32)
+    smooth = torch.tensor(smooth_action_chunks(BATCH, cfg.action_horizon, cfg.action_dim, seed + 1),
+                          dtype=torch.float32)
     batch["action"] = smooth * 0.8 + 0.05  # raw actions whose normalized chunks stay near the FAST fit range
     pad = torch.zeros(BATCH, cfg.action_horizon, dtype=torch.bool)
     pad[0, -2:] = True
@@ -178,7 +179,8 @@ def policy_entry(cfg) -> dict[str, Any]:
     return {"loss": digest(loss), "grads": digest_many(grads), "chunk": digest(chunk),
             "stream": digest(torch.stack(streamed)), "select": digest(torch.stack(selected)),
             "stream_cache_hits": [h if h == "-" else (None if h is None else bool(h)) for h in hits],
-            "caches_past": bool(stream.caches_past), **extra, **({"fast_unconstrained_tokens": digest(tokens), "fast_decode_logits": digest(logits)}
+            "caches_past": bool(stream.caches_past), **extra,
+            **({"fast_unconstrained_tokens": digest(tokens), "fast_decode_logits": digest(logits)}
                if tokens is not None else {})}
 
 

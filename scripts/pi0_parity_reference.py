@@ -49,10 +49,12 @@ OTHER_SIZE = (24, 40)  # the second camera of the end-to-end batch arrives at th
 def small_lerobot(modeling_pi0):
     """Replace ``get_gemma_config`` and the PaliGemma constructor in ``modeling_pi0``'s namespace."""
     d = DIMS
-    real_config, real_paligemma = modeling_pi0.get_gemma_config, modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma
+    real_config = modeling_pi0.get_gemma_config
+    real_paligemma = modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma
 
     def get_gemma_config(variant: str):
-        width, mlp = {"gemma_2b": (d["text_width"], d["text_mlp"]), "gemma_300m": (d["expert_width"], d["expert_mlp"])}[variant]
+        width, mlp = {"gemma_2b": (d["text_width"], d["text_mlp"]),
+                      "gemma_300m": (d["expert_width"], d["expert_mlp"])}[variant]
         return modeling_pi0.GemmaConfig(width=width, depth=d["depth"], mlp_dim=mlp, num_heads=d["heads"],
                                         num_kv_heads=d["kv_heads"], head_dim=d["head_dim"])
 
@@ -99,7 +101,8 @@ def tiny_tokenizer(directory: Path):
     specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
     tok.train_from_iterator([t + "\n" for t in TOKENIZER_TASKS] * 4,
                             trainers.BpeTrainer(vocab_size=120, special_tokens=specials, show_progress=False))
-    tok.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", tok.token_to_id("<bos>"))])
+    tok.post_processor = processors.TemplateProcessing(single="<bos> $A",
+                                                       special_tokens=[("<bos>", tok.token_to_id("<bos>"))])
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, bos_token="<bos>", eos_token="<eos>", pad_token="<pad>",
                                    unk_token="<unk>")
     fast.save_pretrained(directory)
@@ -107,9 +110,11 @@ def tiny_tokenizer(directory: Path):
 
 
 def pi0_config(PI0Config, FeatureType, PolicyFeature, image: int, dtype: str = "float32", **kw):
-    feats = {f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, image, image)) for c in CAMERAS}
+    feats = {f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, image, image))
+             for c in CAMERAS}
     feats["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
-    return PI0Config(input_features=feats, output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+    action = PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))
+    return PI0Config(input_features=feats, output_features={"action": action},
                      image_resolution=(image, image), device="cpu", dtype=dtype, **kw)
 
 
@@ -174,7 +179,8 @@ def main() -> int:
     h = w = d["image"]
     images = {c: torch.rand(BATCH, 3, h, w, generator=g) for c in CAMERAS}
     other = torch.rand(BATCH, 3, *OTHER_SIZE, generator=g)
-    state = torch.randn(BATCH, STATE_DIM, generator=g) * stats["observation.state"]["std"] + stats["observation.state"]["mean"]
+    state_stats = stats["observation.state"]
+    state = torch.randn(BATCH, STATE_DIM, generator=g) * state_stats["std"] + state_stats["mean"]
     actions = torch.randn(BATCH, HORIZON, ACTION_DIM, generator=g) * stats["action"]["std"] + stats["action"]["mean"]
     noise = torch.randn(BATCH, HORIZON, cfg.max_action_dim, generator=g)
     time = torch.tensor([0.3, 0.8])
@@ -202,7 +208,8 @@ def main() -> int:
         policy.model.paligemma_with_expert.to_bfloat16_for_selected_params("bfloat16")
         bf16_dtypes = {k: str(v.dtype).replace("torch.", "") for k, v in policy.state_dict().items()}
         res["actions_bf16"] = policy.model.sample_actions(imgs, img_masks, tokens, masks, state_n, noise=noise.clone())
-        res["losses_bf16"] = policy.model.forward(imgs, img_masks, tokens, masks, state_n, actions_n, noise, time).float()
+        res["losses_bf16"] = policy.model.forward(imgs, img_masks, tokens, masks, state_n, actions_n, noise,
+                                                  time).float()
     save_file({k: v.contiguous() for k, v in res.items()}, str(out / "reference.safetensors"))
 
     # real dimensions on the meta device (PI0Policy's state dict is "model." + PI0Pytorch's)

@@ -45,7 +45,7 @@ def main() -> None:
     for _ in range(8):  # the hand off the image's vertical midline, so that a left-right mirror shows too
         o, *_ = raw.step(torch.tensor([[0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 1.0]]))
     cam = o["sensor_data"]["base_camera"]
-    rgb, depth = cam["rgb"][0].numpy(), cam["depth"][0, ..., 0].numpy().astype(np.float64) / 1000.0  # mm -> m
+    depth = cam["depth"][0, ..., 0].numpy().astype(np.float64) / 1000.0  # mm -> m
     params = o["sensor_param"]["base_camera"]
     K, E = params["intrinsic_cv"][0].numpy(), params["extrinsic_cv"][0].numpy()
     hand = [link for link in raw.unwrapped.agent.robot.get_links() if link.name == "panda_hand"][0]
@@ -60,7 +60,8 @@ def main() -> None:
     out["depth_at_hand"] = float(np.min(win(row, col)))
     out["depth_flipped_ud"] = float(np.min(win(h - 1 - row, col)))
     out["depth_flipped_lr"] = float(np.min(win(row, w - 1 - col)))
-    out["depth_top_rows"], out["depth_bottom_rows"] = float(np.median(depth[: h // 8])), float(np.median(depth[-h // 8:]))
+    out["depth_top_rows"] = float(np.median(depth[: h // 8]))
+    out["depth_bottom_rows"] = float(np.median(depth[-h // 8:]))
     raw.close()
     print(json.dumps(out))
 

@@ -21,7 +21,8 @@ def test_split_block_equals_library_layer_forward():
     q, k, v = blocks.project(layer, h, cos, sin)
     ours = blocks.finish(layer, h, blocks.attend(q, k, v, mask, blocks.scale_of(layer)))
     additive = torch.zeros(mask.shape).masked_fill(~mask, torch.finfo(torch.float32).min)[:, None]
-    theirs = library_layer(layer, bb.vlm.config.text_config, 1)(h, attention_mask=additive, position_embeddings=(cos, sin))
+    theirs = library_layer(layer, bb.vlm.config.text_config, 1)(h, attention_mask=additive,
+                                                                position_embeddings=(cos, sin))
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
     # the block's forward is the same three steps, and prepends the keys it is given
     out, (keys, values), (own_k, own_v) = layer(h, cos, sin, mask)

@@ -181,7 +181,8 @@ def _can_mount_tmpfs(where):
     if os.geteuid() != 0 or not shutil.which("mount"):
         return False
     where.mkdir()
-    ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(where)], capture_output=True).returncode == 0
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(where)], capture_output=True)
+    ok = mount.returncode == 0
     if ok:
         subprocess.run(["umount", str(where)], check=True)
     return ok

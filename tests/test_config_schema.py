@@ -75,7 +75,8 @@ def test_one_merge_rule():
     # the policy config and the train config merge by it: normalization is one value in both
     cfg = ContextVLAConfig.from_preset("tiny").replace(normalization={"action": "identity"})
     assert cfg.normalization == {"action": "identity"}
-    train = load_config(preset="pi0-fast", overrides=["policy.fast_tokenizer=/x", "policy.normalization.action=mean_std"])
+    train = load_config(preset="pi0-fast",
+                        overrides=["policy.fast_tokenizer=/x", "policy.normalization.action=mean_std"])
     assert train.policy["normalization"] == {"action": "mean_std"}
     assert train.policy_config().normalization == {"action": "mean_std"}
 

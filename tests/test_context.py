@@ -116,7 +116,8 @@ def joint_hidden_at_n(policy, batch):
     keys = []
     for i, layer in enumerate(bb.layers[: cfg.compress_layer]):
         keys.append(blocks.project(layer, h, cos, sin)[1])
-        h = library_layer(layer, bb.vlm.config.text_config, i)(h, attention_mask=additive, position_embeddings=(cos, sin))
+        h = library_layer(layer, bb.vlm.config.text_config, i)(h, attention_mask=additive,
+                                                               position_embeddings=(cos, sin))
     return h, keys, t * ft
 
 

@@ -23,7 +23,7 @@ def root(tmp_path_factory):
                 "observation.state": {"dtype": "float32", "shape": [4]},
                 "action": {"dtype": "float32", "shape": [3]}}
     with LeRobotWriter(root, fps=10, features=features, conventions=CONV) as w:
-        for e in range(2):
+        for _ in range(2):
             n = 12
             w.add_episode({"observation.images.front": rng.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
                            "observation.images.wrist": rng.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
@@ -49,14 +49,18 @@ def test_compatible_policy_passes_and_builds_dataset(root):
 
 
 @pytest.mark.parametrize("overrides,pattern", [
-    (dict(cameras=["front", "top"]), r"cameras: policy camera 'top' is not in the dataset; dataset cameras: \['front', 'wrist'\]"),
-    (dict(image_size=[64, 64], backbone=dict(vision=dict(patch_size=8))), r"image_size of 'observation.images.front': dataset \(32, 32\), policy \(64, 64\)"),
+    (dict(cameras=["front", "top"]),
+     r"cameras: policy camera 'top' is not in the dataset; dataset cameras: \['front', 'wrist'\]"),
+    (dict(image_size=[64, 64], backbone=dict(vision=dict(patch_size=8))),
+     r"image_size of 'observation.images.front': dataset \(32, 32\), policy \(64, 64\)"),
     (dict(state_dim=5), r"observation.state dim: dataset 4, policy state_dim=5"),
     (dict(action_dim=2), r"action dim: dataset 3, policy action_dim=2"),
     (dict(conventions=dict(fps=20)), r"fps: dataset 10, policy 20"),
     (dict(conventions=dict(gripper="+1=open")), r"conventions.gripper: dataset '\+1=close', policy '\+1=open'"),
-    (dict(conventions=dict(image_orientation="rot180")), r"conventions.image_orientation: dataset 'upright', policy 'rot180'"),
-    (dict(conventions=dict(action_space="ee_delta")), r"conventions.action_space: dataset 'ee_pos_abs', policy 'ee_delta'"),
+    (dict(conventions=dict(image_orientation="rot180")),
+     r"conventions.image_orientation: dataset 'upright', policy 'rot180'"),
+    (dict(conventions=dict(action_space="ee_delta")),
+     r"conventions.action_space: dataset 'ee_pos_abs', policy 'ee_delta'"),
     (dict(normalization={"observation.state": "quantile", "observation.velocity": "mean_std"}),
      r"normalization\['observation.velocity'\]='mean_std': the dataset has no stats for 'observation.velocity'"),
 ])
@@ -86,7 +90,8 @@ def test_missing_stats_entry(root, tmp_path):
     stats = json.loads((copy / "meta/stats.json").read_text())
     del stats["action"]["q99"]
     (copy / "meta/stats.json").write_text(json.dumps(stats))
-    with pytest.raises(ValueError, match=r"normalization\['action'\]='quantile': dataset stats for 'action' lack \['q99'\]"):
+    with pytest.raises(ValueError,
+                       match=r"normalization\['action'\]='quantile': dataset stats for 'action' lack \['q99'\]"):
         check_compatible(copy, tiny(normalization={"action": "quantile"}))
     check_compatible(copy, tiny(normalization={"action": "mean_std"}))
 
@@ -102,7 +107,8 @@ def test_bad_paths_and_files(root, tmp_path):
     info = json.loads((old / "meta/info.json").read_text())
     info["codebase_version"] = "v2.1"
     (old / "meta/info.json").write_text(json.dumps(info))
-    with pytest.raises(DatasetFormatError, match=r"codebase_version 'v2.1' is not supported; supported versions: \['v3.0'\]"):
+    with pytest.raises(DatasetFormatError,
+                       match=r"codebase_version 'v2.1' is not supported; supported versions: \['v3.0'\]"):
         DatasetMeta(old)
     novid = tmp_path / "novid"
     shutil.copytree(root, novid)

@@ -120,7 +120,8 @@ def test_corrupt_frame_bytes_found_by_the_deep_check(ds):
 def test_parquet_missing_column_wrong_dtype_and_nan_actions(ds):
     def change(t):
         t = t.drop_columns(["observation.state"])
-        action = pc.cast(t.column("action"), pa.list_(pa.float64(), t.column("action").type.list_size))  # float64 where info.json says float32
+        # float64 where info.json says float32
+        action = pc.cast(t.column("action"), pa.list_(pa.float64(), t.column("action").type.list_size))
         return set_column(t, "action", action)
 
     rewrite_data(ds, change)

@@ -200,7 +200,8 @@ def test_writer_input_errors(tmp_path):
     with pytest.raises(ValueError, match="task"):
         w.add_episode(ep)
     with pytest.raises(ValueError, match="even"):
-        LeRobotWriter(tmp_path / "odd", fps=FPS, features={"observation.images.a": {"dtype": "video", "shape": [31, 32, 3]}})
+        LeRobotWriter(tmp_path / "odd", fps=FPS,
+                      features={"observation.images.a": {"dtype": "video", "shape": [31, 32, 3]}})
     w.add_episode(ep, task="ok")
     w.finalize()
     with pytest.raises(FileExistsError):

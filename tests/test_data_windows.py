@@ -140,7 +140,8 @@ def test_subset_of_cameras_and_episodes(root):
     item = ds[0]
     assert "observation.images.front" not in item
     assert int(item["episode_index"]) == 2 and int(item["index"]) == 32
-    with pytest.raises(ValueError, match=r"camera 'top' is not in the dataset.*available cameras: \['front', 'wrist'\]"):
+    with pytest.raises(ValueError,
+                       match=r"camera 'top' is not in the dataset.*available cameras: \['front', 'wrist'\]"):
         MultiFrameDataset(root, num_frames=2, cameras=["top"])
 
 

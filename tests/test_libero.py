@@ -57,7 +57,7 @@ def test_libero_spatial_adapter(env):
     np.testing.assert_allclose(state[6:], env.raw_obs["robot0_gripper_qpos"], rtol=1e-6)
     assert obs["task"] == env.task_description
 
-    for t in range(3):
+    for _ in range(3):
         obs, reward, terminated, truncated, info = env.step(np.zeros(7, np.float32))
     assert env.inner.timestep == 13 and env.t == 3 and not truncated and info["step"] == 3
     with pytest.raises(ValueError, match="7 values"):

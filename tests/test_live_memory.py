@@ -47,7 +47,8 @@ def _tiny_policy(checkpointing: bool):
                                        normalization={"observation.state": "identity", "action": "identity"})
     torch.manual_seed(0)
     policy = ContextVLAPolicy(cfg).train()
-    tc = TrainConfig.from_dict(resolve_dict({"freeze": {"vision_tower": True}, "gradient_checkpointing": checkpointing}))
+    tc = TrainConfig.from_dict(resolve_dict({"freeze": {"vision_tower": True},
+                                             "gradient_checkpointing": checkpointing}))
     prepare_for_training(policy, tc, "fp32")
     return cfg, policy
 

@@ -174,8 +174,8 @@ def test_padded_frames_do_not_matter_and_the_oldest_frame_does(tiny_config):
     short = make(tiny_config, num_frames=2)
     short.load_state_dict(policy.state_dict())
     two = {k: (v[:, 2:] if k.startswith("observation.images.") else v) for k, v in batch.items()}
-    torch.testing.assert_close(actions(policy, pad_history(batch, tiny_config, torch.tensor([[True, True, False, False]] * 2))),
-                               actions(short, two), atol=1e-5, rtol=1e-5)
+    padded = pad_history(batch, tiny_config, torch.tensor([[True, True, False, False]] * 2))
+    torch.testing.assert_close(actions(policy, padded), actions(short, two), atol=1e-5, rtol=1e-5)
 
 
 def test_the_vlm_sees_only_the_current_frame_and_text(tiny_config):

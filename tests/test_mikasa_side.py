@@ -63,7 +63,8 @@ def test_declared_conventions_hold():
     assert opening[0] > 0.07 and opening[1] < 0.01 and opening[2] > 0.07, opening  # +1 = open
     assert r["front_equals_rgbd_render"]
     near = abs(r["depth_at_hand"] - r["hand_cam_z"]) < 0.08
-    assert near and abs(r["depth_flipped_ud"] - r["hand_cam_z"]) > 0.1 and abs(r["depth_flipped_lr"] - r["hand_cam_z"]) > 0.1, r
+    assert near, r
+    assert abs(r["depth_flipped_ud"] - r["hand_cam_z"]) > 0.1 and abs(r["depth_flipped_lr"] - r["hand_cam_z"]) > 0.1, r
     assert r["depth_top_rows"] > r["depth_bottom_rows"]  # looking down at the table: the far side at the top
 
 
@@ -71,7 +72,8 @@ def test_evaluation_through_the_server(tmp_path):
     from contextvla import ContextVLAConfig, ContextVLAPolicy
     from contextvla.mikasa.evaluate import evaluate_env
 
-    conv = {k: v for k, v in catalog.conventions().items() if k in ("image_orientation", "gripper", "action_space", "fps")}
+    conv = {k: v for k, v in catalog.conventions().items()
+            if k in ("image_orientation", "gripper", "action_space", "fps")}
     cfg = ContextVLAConfig.from_preset("tiny", state_dim=7, action_dim=7, max_state_dim=8, max_action_dim=8,
                                        max_text_len=128, normalization={"observation.state": "identity",
                                                                         "action": "identity"}, conventions=conv)

@@ -229,7 +229,8 @@ def test_generate_front_only_trains_and_evaluates_on_a_front_only_env(tmp_path, 
     assert cameras_for_policies("pick-place", None, [ckpt, "expert"]) == {"cameras": ("front",)}
     assert cameras_for_policies("pick-place", None, ["expert"]) == {}  # nothing to go by: both cameras
     assert cameras_for_policies("pick-place", None, [ckpt, "nn:data"]) == {}
-    assert cameras_for_policies("pick-place", {"cameras": ["front", "wrist"]}, [ckpt]) == {"cameras": ["front", "wrist"]}
+    both = {"cameras": ["front", "wrist"]}
+    assert cameras_for_policies("pick-place", both, [ckpt]) == both
     assert cameras_for_policies("own_env:make_pick_place", None, [ckpt]) == {}
 
     assert main(["generate", "--task", "pick-place", "--episodes", "1", "--out", str(tmp_path / "bad"),

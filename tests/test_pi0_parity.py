@@ -1,8 +1,8 @@
 """``single`` mode against LeRobot 0.6.1's own pi0 (scripts/check_pi0_parity.py).
 
 Needs the side environment with LeRobot (recipe in the script's docstring), found at
-``$CONTEXTVLA_LEROBOT_ENV`` (default ``.side/lerobot061`` in the repository, see ``contextvla.side_envs``). Without it the test skips and says
-why: CI does not have it.
+``$CONTEXTVLA_LEROBOT_ENV`` (default ``.side/lerobot061`` in the repository, see ``contextvla.side_envs``).
+Without it the test skips and says why: CI does not have it.
 """
 
 import json

@@ -44,14 +44,15 @@ def test_resize_with_pad_geometry():
 
 def test_image_resize_switch():
     batch = random_batch(ContextVLAConfig.from_preset("tiny"), batch_size=1)
-    other = {**batch, **{k: torch.rand(1, batch[k].shape[1], 3, 24, 40) for k in batch if k.startswith("observation.images.")}}
+    other = {**batch, **{k: torch.rand(1, batch[k].shape[1], 3, 24, 40)
+                         for k in batch if k.startswith("observation.images.")}}
     # our presets keep the clear shape error
     cfg = ContextVLAConfig.from_preset("tiny", normalization=NO_NORM)
     assert cfg.image_resize == "off"
     torch.manual_seed(0)
     policy = ContextVLAPolicy(cfg).eval()
-    with pytest.raises(ValueError, match=r"expected shape \(B, T, C, H, W\) = \(1, 4, 3, 32, 32\), got \(1, 4, 3, 24, 40\)"
-                       r" \(image_resize='pad' fits other sizes\)"):
+    with pytest.raises(ValueError, match=r"expected shape \(B, T, C, H, W\) = \(1, 4, 3, 32, 32\), "
+                       r"got \(1, 4, 3, 24, 40\) \(image_resize='pad' fits other sizes\)"):
         policy.prepare_observation(other)
     with pytest.raises(ValueError, match="image_resize='bicubic' is not one of"):
         cfg.replace(image_resize="bicubic")
@@ -63,7 +64,8 @@ def test_image_resize_switch():
     noise = fixed_noise(cfg, batch_size=1)
     torch.testing.assert_close(padded.eval().predict_action_chunk(other, noise=noise),
                                policy.predict_action_chunk(fitted, noise=noise), rtol=0, atol=0)
-    with pytest.raises(ValueError, match=r"expected shape \(B, T, C, H, W\) = \(1, 4, 3, 32, 32\), got \(1, 4, 1, 24, 40\)$"):
+    with pytest.raises(ValueError,
+                       match=r"expected shape \(B, T, C, H, W\) = \(1, 4, 3, 32, 32\), got \(1, 4, 1, 24, 40\)$"):
         padded.prepare_observation({**other, "observation.images.front": torch.rand(1, 4, 1, 24, 40)})
 
 

@@ -84,7 +84,8 @@ def test_same_noise_same_actions_and_noise_matters(tiny_config):
 @pytest.mark.parametrize(
     "corrupt,match",
     [
-        (lambda b: b.pop("observation.images.wrist"), r"missing 'observation.images.wrist'.*cameras \['front', 'wrist'\]"),
+        (lambda b: b.pop("observation.images.wrist"),
+         r"missing 'observation.images.wrist'.*cameras \['front', 'wrist'\]"),
         (lambda b: b.__setitem__("observation.images.front", b["observation.images.front"][:, 1:]),
          r"observation.images.front: expected shape \(B, T, C, H, W\) = \(2, 4, 3, 32, 32\), got \(2, 3, 3, 32, 32\)"),
         (lambda b: b.__setitem__("observation.images.front", torch.rand(2, 4, 3, 64, 64)),
@@ -96,7 +97,8 @@ def test_same_noise_same_actions_and_noise_matters(tiny_config):
          r"observation.state: expected shape .* = \(2, 4\), got \(2, 6\)"),
         (lambda b: b.__setitem__("observation.images.front", b["observation.images.front"] * 255),
          r"observation.images.front: values must lie in \[0, 1\]"),
-        (lambda b: b.update({f"observation.images.{c}_is_pad": torch.ones(2, 4, dtype=torch.bool) for c in ("front", "wrist")}),
+        (lambda b: b.update({f"observation.images.{c}_is_pad": torch.ones(2, 4, dtype=torch.bool)
+                             for c in ("front", "wrist")}),
          r"current \(last\) frame is marked as padding"),
     ],
 )
@@ -112,7 +114,8 @@ def test_uint8_images_are_accepted_as_0_255(tiny_config):
     torch.manual_seed(0)
     policy = ContextVLAPolicy(tiny_config).eval()
     batch = random_batch(tiny_config)
-    as_u8 = {k: ((v * 255).round().to(torch.uint8) if k.startswith("observation.images.") else v) for k, v in batch.items()}
+    as_u8 = {k: ((v * 255).round().to(torch.uint8) if k.startswith("observation.images.") else v)
+             for k, v in batch.items()}
     as_f = {k: (v.float() / 255 if k.startswith("observation.images.") else v) for k, v in as_u8.items()}
     noise = fixed_noise(tiny_config)
     assert torch.equal(policy.predict_action_chunk(as_u8, noise=noise), policy.predict_action_chunk(as_f, noise=noise))
@@ -190,7 +193,8 @@ def test_vision_pool_averages_token_blocks_before_the_projector(tiny_config):
         plain = ContextVLAPolicy(tiny_config).backbone
     torch.testing.assert_close(tokens, expected, atol=1e-5, rtol=1e-5)
     with torch.no_grad():  # vision_pool=1 is PaliGemma's own get_image_features
-        torch.testing.assert_close(plain.embed_images(pixels), plain.vlm.model.get_image_features(pixels * 2 - 1).pooler_output)
+        torch.testing.assert_close(plain.embed_images(pixels),
+                                   plain.vlm.model.get_image_features(pixels * 2 - 1).pooler_output)
     loss, _ = policy(random_batch(cfg))
     assert torch.isfinite(loss)
     with pytest.raises(ValueError, match="vision_pool"):

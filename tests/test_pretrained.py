@@ -43,7 +43,8 @@ NO_NORM = {"observation.state": "identity", "action": "identity"}
 def dims_of(cfg: ContextVLAConfig) -> dict:
     b, e = cfg.backbone, cfg.expert
     return dict(vw=b.vision.hidden_size, vmlp=b.vision.intermediate_size, vl=b.vision.num_hidden_layers,
-                patch=b.vision.patch_size, image=cfg.image_size[0], tw=b.text.hidden_size, tmlp=b.text.intermediate_size,
+                patch=b.vision.patch_size, image=cfg.image_size[0], tw=b.text.hidden_size,
+                tmlp=b.text.intermediate_size,
                 tl=b.text.num_hidden_layers, heads=b.text.num_attention_heads, kv=b.text.num_key_value_heads,
                 hd=b.text.head_dim, vocab=b.vocab_size, ew=e.hidden_size, emlp=e.intermediate_size,
                 el=e.num_hidden_layers, ms=cfg.max_state_dim, ma=cfg.max_action_dim)
@@ -181,7 +182,8 @@ def test_tiny_checkpoint_reproduces_forward_from_raw_tensors(tmp_path, layout):
                                             raw[pre + V + "encoder.layers.0.self_attn.q_proj.bias"]))
         feats = torch.randn(2, 5, 32, generator=g)
         P = pre + "paligemma_with_expert.paligemma.model.multi_modal_projector.linear."
-        torch.testing.assert_close(bb.vlm.model.multi_modal_projector(feats), F.linear(feats, raw[P + "weight"], raw[P + "bias"]))
+        torch.testing.assert_close(bb.vlm.model.multi_modal_projector(feats),
+                                   F.linear(feats, raw[P + "weight"], raw[P + "bias"]))
         # language model: embeddings come from the (tied) lm_head tensor; first layer q/k/v; final norm
         ids = torch.tensor([[5, 17, 1000, 3]])
         lm_head = raw[pre + "paligemma_with_expert.paligemma.lm_head.weight"]
@@ -199,12 +201,15 @@ def test_tiny_checkpoint_reproduces_forward_from_raw_tensors(tmp_path, layout):
         el = head.expert.layers[0]
         hn = rms(e, raw[pre + EX + "layers.0.post_attention_layernorm.weight"])
         ref = F.gelu(hn @ raw[pre + EX + "layers.0.mlp.gate_proj.weight"].T, approximate="tanh")
-        ref = (ref * (hn @ raw[pre + EX + "layers.0.mlp.up_proj.weight"].T)) @ raw[pre + EX + "layers.0.mlp.down_proj.weight"].T
+        up, down = raw[pre + EX + "layers.0.mlp.up_proj.weight"], raw[pre + EX + "layers.0.mlp.down_proj.weight"]
+        ref = (ref * (hn @ up.T)) @ down.T
         torch.testing.assert_close(el.mlp(el.post_attention_layernorm(e)), ref)
         a = torch.randn(2, 9, 32, generator=g)
         torch.testing.assert_close(el.self_attn.o_proj(a), a @ raw[pre + EX + "layers.0.self_attn.o_proj.weight"].T)
         # projections of the suffix
-        s, act, w = torch.randn(2, 8, generator=g), torch.randn(2, 8, 8, generator=g), torch.randn(2, 8, 64, generator=g)
+        s = torch.randn(2, 8, generator=g)
+        act = torch.randn(2, 8, 8, generator=g)
+        w = torch.randn(2, 8, 64, generator=g)
         for name, inp in (("state_proj", s), ("action_in_proj", act), ("action_out_proj", e),
                           ("action_time_mlp_in", w), ("action_time_mlp_out", e)):
             torch.testing.assert_close(getattr(head, name)(inp),
@@ -267,7 +272,8 @@ def test_untied_lerobot_061_checkpoint_loads_strictly(tmp_path, fast_dir):
     bb = policy.backbone
     assert torch.equal(bb.vlm.model.language_model.embed_tokens.weight, raw[embed])  # as LeRobot's from_pretrained
     assert bb.lm_head.weight is bb.vlm.model.language_model.embed_tokens.weight
-    torch.testing.assert_close(bb.embed_text(torch.tensor([[5, 17]])), raw[embed][torch.tensor([[5, 17]])] * math.sqrt(64))
+    ids = torch.tensor([[5, 17]])
+    torch.testing.assert_close(bb.embed_text(ids), raw[embed][ids] * math.sqrt(64))
     # a head that decodes with lm_head (pi0-FAST) refuses the file instead of using the wrong tensor
     with pytest.raises(ValueError, match=r"lm_head.weight and .*embed_tokens.weight differ.*'fast' head reads lm_head"):
         load_pi0(tmp_path / "ckpt", preset="tiny", strict=False, action_head="fast", fast_tokenizer=fast_dir,
@@ -339,7 +345,8 @@ def test_dtype_rule(tmp_path, rule):
                    ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")}
     assert len(projections) == 10
     assert fp32 == (norms | vision | projections if rule == "lerobot" else norms | embeddings | projections)
-    assert "backbone.vlm.model.language_model.embed_tokens.weight" in bf16 and "head.expert.layers.0.mlp.up_proj.weight" in bf16
+    assert "backbone.vlm.model.language_model.embed_tokens.weight" in bf16
+    assert "head.expert.layers.0.mlp.up_proj.weight" in bf16
     full = load_pi0(tmp_path / "ckpt", preset="tiny", dtype="float32", normalization=NO_NORM)
     assert {p.dtype for p in full.parameters()} == {torch.float32}
 
@@ -356,7 +363,8 @@ def test_normalization_stats_are_picked_up(tmp_path):
     save_file(flat, str(d / "policy_preprocessor_step_3_normalizer_processor.safetensors"))
     (d / "policy_preprocessor.json").write_text(json.dumps({"name": "policy_preprocessor", "steps": [
         {"registry_name": "rename_observations_processor", "config": {}},
-        {"registry_name": "normalizer_processor", "state_file": "policy_preprocessor_step_3_normalizer_processor.safetensors",
+        {"registry_name": "normalizer_processor",
+         "state_file": "policy_preprocessor_step_3_normalizer_processor.safetensors",
          "config": {"norm_map": {"VISUAL": "IDENTITY", "STATE": "QUANTILES", "ACTION": "MEAN_STD"}}}]}))
     p = load_pi0(d, preset="tiny", dtype="float32")
     assert p.load_report.stats_source == "policy_preprocessor_step_3_normalizer_processor.safetensors"
@@ -450,7 +458,8 @@ def test_load_paligemma_hf_layout_with_fresh_expert(tmp_path):
     old = {}
     for k, shape in ref.items():
         k = k.replace("model.language_model.", "language_model.model.").replace("model.vision_tower.", "vision_tower.")
-        k = k.replace("model.multi_modal_projector.", "multi_modal_projector.").replace("lm_head.", "language_model.model.embed_tokens.")
+        k = k.replace("model.multi_modal_projector.", "multi_modal_projector.")
+        k = k.replace("lm_head.", "language_model.model.embed_tokens.")
         old[k] = torch.randn(shape, generator=g)
     d = tmp_path / "paligemma"
     d.mkdir()
@@ -458,8 +467,10 @@ def test_load_paligemma_hf_layout_with_fresh_expert(tmp_path):
     shards = {"model-00001-of-00002.safetensors": names[::2], "model-00002-of-00002.safetensors": names[1::2]}
     for f, ks in shards.items():
         save_file({k: old[k] for k in ks}, str(d / f))
-    (d / "model.safetensors.index.json").write_text(json.dumps({"weight_map": {k: f for f, ks in shards.items() for k in ks}}))
-    (d / "config.json").write_text(json.dumps({"model_type": "paligemma", "text_config": {"model_type": "gemma", "vocab_size": 1024},
+    weight_map = {k: f for f, ks in shards.items() for k in ks}
+    (d / "model.safetensors.index.json").write_text(json.dumps({"weight_map": weight_map}))
+    (d / "config.json").write_text(json.dumps({"model_type": "paligemma",
+                                               "text_config": {"model_type": "gemma", "vocab_size": 1024},
                                                "vision_config": {"image_size": 32, "patch_size": 8}}))
     torch.manual_seed(0)
     p = load_paligemma(d, preset="tiny", dtype="float32", normalization=NO_NORM)
@@ -471,12 +482,14 @@ def test_load_paligemma_hf_layout_with_fresh_expert(tmp_path):
     torch.manual_seed(0)
     fresh = ContextVLAPolicy(tiny_cfg(normalization=NO_NORM))
     assert all(p.head.state_dict()[k].device.type == "cpu" for k in p.head.state_dict())
-    std, want = float(p.head.action_out_proj.weight.detach().std()), float(fresh.head.action_out_proj.weight.detach().std())
+    std = float(p.head.action_out_proj.weight.detach().std())
+    want = float(fresh.head.action_out_proj.weight.detach().std())
     assert std == pytest.approx(want, rel=0.3)
     out = p.eval().predict_action_chunk(random_batch(p.config), noise=fixed_noise(p.config))
     assert torch.isfinite(out).all()
     (d / "config.json").write_text(json.dumps({"model_type": "paligemma", "text_config": {"vocab_size": 2048}}))
-    with pytest.raises(CheckpointMismatch, match=r"embed_tokens.weight: checkpoint \[1024, 64\] vs policy \[2048, 64\]"):
+    with pytest.raises(CheckpointMismatch,
+                       match=r"embed_tokens.weight: checkpoint \[1024, 64\] vs policy \[2048, 64\]"):
         load_paligemma(d, preset="tiny", normalization=NO_NORM)
 
 

@@ -153,7 +153,6 @@ def test_single_mode_equals_library_forward(views):
             grid = inputs["image_grid_thw"][0]
             chained = torch.cat([bb.vlm.model.get_vision_position_ids(0, grid, 1, 2),
                                  bb.vlm.model.get_vision_position_ids(4, grid, 1, 2)], dim=1)  # starts 0, max+1
-            n_img = views * bb.tokens_per_image
             text = torch.arange(ids.shape[1]).expand(3, 2, -1) + 8
             inputs["position_ids"] = torch.cat([chained[:, None].expand(3, 2, -1), text], dim=-1)
             out = lib.model(**inputs, attention_mask=valid_full.long())  # the library's own causal mask

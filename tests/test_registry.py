@@ -123,7 +123,8 @@ def test_no_capability_probe_on_a_head_or_backbone():
     probes = []
     for path in src.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("hasattr", "getattr")
-                    and node.args and any(w in ast.unparse(node.args[0]) for w in ("head", "backbone", "bb"))):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+                    and node.func.id in ("hasattr", "getattr") and node.args
+                    and any(w in ast.unparse(node.args[0]) for w in ("head", "backbone", "bb"))):
                 probes.append(f"{path.relative_to(src)}:{node.lineno}: {ast.unparse(node)}")
     assert not probes, probes

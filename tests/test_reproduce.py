@@ -201,7 +201,8 @@ def test_train_runs_failure_names_the_run_and_stops_the_others(tmp_path, fake_tr
     *_, monkeypatch = fake_trainer
     real = experiments.launch
     monkeypatch.setattr(experiments, "launch",
-                        lambda cmd, log, env: real(cmd, log, env, fail="bad", sleep="0.1" if any(a.endswith("/bad") for a in cmd) else "30"))
+                        lambda cmd, log, env: real(cmd, log, env, fail="bad",
+                                                   sleep="0.1" if any(a.endswith("/bad") for a in cmd) else "30"))
     runs = [TrainRun(n, tmp_path / "data", tmp_path / n) for n in ("slow", "bad")]
     with pytest.raises(TrainRunError, match=r"training bad failed \(exit 3\)") as e:
         train_runs(runs, preset="tiny", steps=3, jobs=2)
@@ -324,11 +325,13 @@ def test_tables_are_built_from_the_result_jsons(tmp_path):
     assert table7[5] == "| 8 | 3 | contextvla-n3 | - | - | - | - |"
     assert "| n/a | n/a |" in table7[6]
     assert "- pnp-twice contextvla-n4: compress_layer=4" in md
-    assert "Wall time of this invocation 1.5 min" in md and "clench contextvla 0.008" in md  # McNemar: 8 vs 0 discordant
+    assert "Wall time of this invocation 1.5 min" in md
+    assert "clench contextvla 0.008" in md  # McNemar: 8 vs 0 discordant
     # mem vs contextvla with the same frames: 2 discordant episodes each way round -> p = 0.5
-    assert "`mem` vs `contextvla` with the same frames (paired seeds): pnp-twice mem 0.500, pnp-twice mem-f2 0.500." in md
-    th = lines.index("| frames | contextvla success | mem success | p (mem vs contextvla) | train time (contextvla / mem) "
-                     "| ms per call (contextvla / mem) |")
+    assert ("`mem` vs `contextvla` with the same frames (paired seeds): pnp-twice mem 0.500, "
+            "pnp-twice mem-f2 0.500.") in md
+    th = lines.index("| frames | contextvla success | mem success | p (mem vs contextvla) "
+                     "| train time (contextvla / mem) | ms per call (contextvla / mem) |")
     assert lines[th + 2] == ("| 2 | 3/10 (30%, CI 10-50) | 1/10 (10%, CI 0-30) | 0.500 | 2.0 / 2.0 min "
                              "| 10.0 / 9.0 |")
     assert lines[th + 3] == "| 4 | - | - | - | - / - min | - / - |"
@@ -379,7 +382,8 @@ def test_reproduce_one_task_end_to_end_then_resumes(tmp_path, monkeypatch, capsy
     monkeypatch.setattr(experiments, "launch", lambda *a: calls.append("train"))
     monkeypatch.setattr(contextvla.sim.generate, "generate_dataset", lambda *a, **k: calls.append("generate"))
     real_compare = contextvla.eval.compare
-    monkeypatch.setattr(contextvla.eval, "compare", lambda p, *a, **k: calls.append(k["names"]) or real_compare(p, *a, **k))
+    monkeypatch.setattr(contextvla.eval, "compare",
+                        lambda p, *a, **k: calls.append(k["names"]) or real_compare(p, *a, **k))
     assert main(argv) == 0
     assert calls == []
     assert "reusing" in capsys.readouterr().out

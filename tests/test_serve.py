@@ -195,7 +195,7 @@ def test_malformed_input_gets_an_error_and_the_connection_survives(policy):
             "nan state": ({**good, "observation/state": np.full(4, np.nan, np.float32)}, "NaN"),
             "no prompt": ({k: v for k, v in good.items() if k != "prompt"}, "missing prompt"),
         }
-        for name, (obs, pattern) in bad_cases.items():
+        for obs, pattern in bad_cases.values():
             with pytest.raises(RuntimeError, match=pattern):
                 c.infer(obs)
         # the errors left the episode untouched: the first good frame is still step 0
@@ -466,7 +466,8 @@ def test_rtc_field_runs_real_time_chunking_and_old_clients_are_unaffected(policy
         # a malformed field is refused by name; the episode goes on untouched
         good = openpi_obs(frames[0])
         for bad, pattern in [({"prev_chunk_left_over": left}, "needs 'prev_chunk_left_over'"),
-                             ({"prev_chunk_left_over": left, "inference_delay": 2.5}, "inference_delay: expected an int"),
+                             ({"prev_chunk_left_over": left, "inference_delay": 2.5},
+                              "inference_delay: expected an int"),
                              ({"prev_chunk_left_over": left[:, :2], "inference_delay": 1}, r"expected shape \(B, L"),
                              ({"prev_chunk_left_over": left, "inference_delay": 9}, "longer than prev_chunk_left_over"),
                              ({"prev_chunk_left_over": left, "inference_delay": 1, "beta": 3}, "unknown field"),

@@ -111,7 +111,8 @@ def test_pnp_twice_transport_direction_is_ambiguous():
     env = make_env("pnp-twice")
     expert = make_expert(env)
     # all y offsets zero, so both transports follow the same line
-    records = _run(env, expert, seed=2, options={"cube_xy": [-0.13, 0.0], "drop_b": [0.13, 0.0], "drop_a": [-0.13, 0.0]})
+    records = _run(env, expert, seed=2,
+                   options={"cube_xy": [-0.13, 0.0], "drop_b": [0.13, 0.0], "drop_a": [-0.13, 0.0]})
     to_b = [r for r in records if r[2] == "carry_to_b"]
     to_a = [r for r in records if r[2] == "carry_to_a"]
     x = lambda r: float(r[0]["observation.state"][0])  # noqa: E731
@@ -156,7 +157,8 @@ def test_clench_half_open_is_ambiguous():
     closing = [r for r in records if r[2] == "closing"]
     opening = [r for r in records if r[2] == "opening"]
     op = lambda r: float(r[0]["observation.state"][3])  # noqa: E731
-    rc, ro = min(((p, q) for p in closing for q in opening), key=lambda pq: abs(op(pq[0]) - op(pq[1])) + abs(op(pq[0]) - half))
+    rc, ro = min(((p, q) for p in closing for q in opening),
+                 key=lambda pq: abs(op(pq[0]) - op(pq[1])) + abs(op(pq[0]) - half))
     assert abs(op(rc) - op(ro)) < 0.002 and abs(op(rc) - half) < 0.01
     for cam in ("front", "wrist"):
         assert _mad(rc[0], ro[0], cam) < 1.0, cam

@@ -203,9 +203,11 @@ def test_mem_keeps_per_frame_features_and_prepares_the_vision_past(tiny_config, 
     stream = StreamingPolicy(policy)
     featured, pasts, currents = [], [], []
     real_feat, real_past, real_cur = context.memory_features, context.memory_past, context.memory_current
-    monkeypatch.setattr(context, "memory_features", lambda bb, cfg, x: featured.append(x.shape[1]) or real_feat(bb, cfg, x))
+    monkeypatch.setattr(context, "memory_features",
+                        lambda bb, cfg, x: featured.append(x.shape[1]) or real_feat(bb, cfg, x))
     monkeypatch.setattr(context, "memory_past", lambda *a, **k: pasts.append(a[2].shape[1]) or real_past(*a, **k))
-    monkeypatch.setattr(context, "memory_current", lambda bb, cfg, past, f, **k: currents.append(f.shape) or real_cur(bb, cfg, past, f, **k))
+    monkeypatch.setattr(context, "memory_current",
+                        lambda bb, cfg, past, f, **k: currents.append(f.shape) or real_cur(bb, cfg, past, f, **k))
     for t in range(7):
         stream.select_action(obs[t], noise=noise[t])
         if stream.timings.get("step") == t and t:

@@ -1,4 +1,5 @@
-"""Bad input fails before training with a clear message; a NaN loss stops training at its step and saves nothing corrupt."""
+"""Bad input fails before training with a clear message; a NaN loss stops training at its step and saves nothing
+corrupt."""
 
 import numpy as np
 import pytest

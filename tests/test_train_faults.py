@@ -35,7 +35,7 @@ def per_episode_files(root, episodes=4, length=12):
     features["observation.state"] = {"dtype": "float32", "shape": [4]}
     features["action"] = {"dtype": "float32", "shape": [3]}
     with LeRobotWriter(root, fps=20, features=features, data_files_size_in_mb=0, video_files_size_in_mb=0) as w:
-        for e in range(episodes):
+        for _ in range(episodes):
             w.add_episode({"observation.images.front": rng.integers(0, 255, (length, 32, 32, 3), dtype=np.uint8),
                            "observation.images.wrist": rng.integers(0, 255, (length, 32, 32, 3), dtype=np.uint8),
                            "observation.state": rng.normal(size=(length, 4)).astype(np.float32),
@@ -194,7 +194,8 @@ def test_a_bad_dataset_is_refused_before_the_model_is_built_or_its_bad_episodes_
     assert "data/chunk-000/file-001.parquet, episode 1, frame 7, key 'action': NaN/inf" in msg
     assert "videos/observation.images.front/chunk-000/file-002.mp4, episode 2, key 'observation.images.front': " \
            "video file is missing" in msg
-    assert "dataset.skip_bad_episodes=true to train without the 2 episode(s) with errors (1-2; 2 of 4 would remain)" in msg
+    assert ("dataset.skip_bad_episodes=true to train without the 2 episode(s) with errors "
+            "(1-2; 2 of 4 would remain)") in msg
     assert not built and not (tmp_path / "run" / "checkpoints").exists()
 
     trainer = Trainer(cfg(data, tmp_path / "run", "dataset.skip_bad_episodes=true", "steps=2"))

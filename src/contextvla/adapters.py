@@ -127,7 +127,8 @@ def add_lora(policy: nn.Module, parts: dict[str, dict[str, Any]]) -> dict[str, i
         try:
             inject_adapter_in_model(lora, module, adapter_name=part)
         except ValueError as e:
-            raise AdapterError(f"lora.{part}: no decoder-block projection {list(spec['target_modules'])} found: {e}") from e
+            raise AdapterError(f"lora.{part}: no decoder-block projection {list(spec['target_modules'])} "
+                               f"found: {e}") from e
         if hasattr(module, "peft_config"):  # peft's bookkeeping; the adapters are described by our own config
             del module.peft_config
         for layer in module.modules():

@@ -14,7 +14,8 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("contextvla.train.cli", "train a policy on a LeRobot v3 dataset"),
-    "generate": ("contextvla.sim.cli", "generate scripted demonstrations of built-in tasks (or a mixture) as a LeRobot v3 dataset"),
+    "generate": ("contextvla.sim.cli",
+                 "generate scripted demonstrations of built-in tasks (or a mixture) as a LeRobot v3 dataset"),
     "dataset": ("contextvla.data.cli", "inspect a LeRobot v3 dataset; declare its conventions (annotate)"),
     "eval": ("contextvla.eval.cli", "evaluate a checkpoint / expert / random policy on a task"),
     "inspect": ("contextvla.inspect.cli", "what a contextvla checkpoint's context token carries (attention, "

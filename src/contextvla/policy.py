@@ -73,7 +73,8 @@ class ContextVLAPolicy(nn.Module):
         # ``single`` reads only the current frame: it takes a 1-frame batch, or a num_frames batch
         # whose past frames it ignores (so one dataset can feed every mode).
         t_expected = cfg.num_frames
-        first = next((torch.as_tensor(batch[IMAGE_KEY.format(c)]) for c in cfg.cameras if IMAGE_KEY.format(c) in batch), None)
+        first = next((torch.as_tensor(batch[IMAGE_KEY.format(c)]) for c in cfg.cameras
+                      if IMAGE_KEY.format(c) in batch), None)
         if cfg.input_frames == 1 and first is not None and first.ndim == 5 and first.shape[1] == 1:
             t_expected = 1
         tasks = inputs.tasks_of(batch)
@@ -81,8 +82,8 @@ class ContextVLAPolicy(nn.Module):
         images, pads = inputs.window_images(batch, cfg, t_expected, b, self.device)
         state = self.prepare_state(batch, b)
         ids, valid = self.prompt_tokens(tasks, state)
-        return {"images": images, "frame_pad": pads.to(self.device), "state": state, "text_ids": ids, "text_valid": valid,
-                "head_inputs": self.head_inputs(batch)}
+        return {"images": images, "frame_pad": pads.to(self.device), "state": state, "text_ids": ids,
+                "text_valid": valid, "head_inputs": self.head_inputs(batch)}
 
     def fit_image_size(self, key: str, img: torch.Tensor) -> torch.Tensor:
         """Float images (..., 3, H, W) in [0, 1] at the configured size: unchanged if they are, fitted
@@ -111,7 +112,8 @@ class ContextVLAPolicy(nn.Module):
         a = torch.as_tensor(batch[ACTION_KEY])
         expect = (b, cfg.action_horizon, cfg.action_dim)
         if tuple(a.shape) != expect:
-            hint = f" (action_dim {a.shape[-1]} > configured {cfg.action_dim})" if a.ndim == 3 and a.shape[-1] > cfg.action_dim else ""
+            wide = a.ndim == 3 and a.shape[-1] > cfg.action_dim
+            hint = f" (action_dim {a.shape[-1]} > configured {cfg.action_dim})" if wide else ""
             raise ValueError(f"action: expected shape (B, H, D) = {expect}, got {tuple(a.shape)}{hint}")
         a = a.to(self.device, torch.float32)
         if not torch.isfinite(a).all():
@@ -207,7 +209,8 @@ class ContextVLAPolicy(nn.Module):
                 raise ValueError(f"observation is missing {key!r} (policy cameras {list(self.config.cameras)})")
             img = torch.as_tensor(obs[key])
             if img.ndim != 4:
-                raise ValueError(f"{key}: select_action expects one frame per sample (B, C, H, W), got {tuple(img.shape)}")
+                raise ValueError(f"{key}: select_action expects one frame per sample (B, C, H, W), "
+                                 f"got {tuple(img.shape)}")
             frames[key] = img
         self._history.push(frames)
         items, pads = self._history.window()
@@ -251,7 +254,8 @@ class ContextVLAPolicy(nn.Module):
 
     @classmethod
     def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
-        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see ``weights/pi0.py``."""
+        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see
+        ``weights/pi0.py``."""
         from .weights.pi0 import load_pi0
 
         return load_pi0(path_or_repo_id, **overrides)

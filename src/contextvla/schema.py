@@ -8,8 +8,8 @@ and the training run's ``TrainConfig`` (``train/config.py``).
     error naming it by its dotted path and listing the known keys); a field typed as a dataclass
     is built from its sub-dict; other values are coerced to the field's type hint (YAML reads
     ``1e-4`` as a string: ``"1e-4"`` -> 1e-4 for a float, ``6e1`` -> 60 for an int, ``"true"`` ->
-    True, a number -> a string for a str field, a list -> a tuple for a tuple field). A value that cannot be coerced is an error naming
-    its key. Errors are ``ConfigError`` (a ``ValueError``).
+    True, a number -> a string for a str field, a list -> a tuple for a tuple field). A value that
+    cannot be coerced is an error naming its key. Errors are ``ConfigError`` (a ``ValueError``).
 
 ``merge(base, overrides)``
     The one merge rule, used for presets, files, dotted overrides and checkpoint configs: a key

@@ -304,5 +304,6 @@ def quick(args: argparse.Namespace) -> int:
         opt.step()
         losses.append(m["loss"])
     print(f"loss: first 5 steps {sum(losses[:5]) / 5:.3f} -> last 5 steps {sum(losses[-5:]) / 5:.3f}")
-    print("action chunk (sample 0, first 3 steps):\n", policy.eval().predict_action_chunk(batch)[0, :3].numpy().round(3))
+    chunk = policy.eval().predict_action_chunk(batch)
+    print("action chunk (sample 0, first 3 steps):\n", chunk[0, :3].numpy().round(3))
     return 0

@@ -243,8 +243,9 @@ def ensure_task_data(s: Settings, task: str) -> Path:
     if (path / "meta" / "info.json").is_file():
         got = read_summary(path)
         if (got.get("episodes"), got.get("generation_seed")) != (DEMOS, 0):
-            raise RankingError(f"{path} holds {got.get('episodes')} demonstrations (seed {got.get('generation_seed')}), "
-                               f"the grid uses {DEMOS} (seed 0): remove it or use another --out")
+            raise RankingError(f"{path} holds {got.get('episodes')} demonstrations "
+                               f"(seed {got.get('generation_seed')}), the grid uses {DEMOS} (seed 0): remove it or "
+                               "use another --out")
         return path
     print(f"[data] {task}: {DEMOS} demonstrations")
     return generate_dataset(task, DEMOS, path, workers=max(1, s.workers, 2), seed=0, overwrite=True)

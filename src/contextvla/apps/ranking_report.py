@@ -220,7 +220,8 @@ def markdown(data: dict[str, Any], nums: dict[str, Any]) -> str:
     if data["diagnostics"]:
         lines += ["## What the context token carries (`contextvla inspect`, every contextvla run)", "",
                   "| regime | task | seed | success | with m unattendable (p) | action queries' mass on m (uniform) "
-                  "| probe balanced accuracy: m / current@n / current@last / majority |", "|---|---|---|---|---|---|---|"]
+                  "| probe balanced accuracy: m / current@n / current@last / majority |",
+                  "|---|---|---|---|---|---|---|"]
         for d in sorted(data["diagnostics"], key=lambda d: (d["regime"], d["task"], d["seed"])):
             masked = f"{d['success_m_masked']}/{d['n']} ({_p(d['p_masked'])})" if "success_m_masked" in d else "-"
             att = d.get("attention") or {}

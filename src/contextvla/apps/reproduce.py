@@ -234,13 +234,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--protocol", choices=("tables", "ranking"), default="tables",
                    help="tables: the paper-style Table 4 / Table 7 runs (one training seed, below); ranking: several "
-                        "training seeds per cell in three regimes, paired seed x episode statistics (contextvla.apps.ranking)")
+                        "training seeds per cell in three regimes, paired seed x episode statistics "
+                        "(contextvla.apps.ranking)")
     ranking.add_arguments(p)
     p.add_argument("--suite", choices=sorted(SUITES), default="nonmarkov", help="the task suite")
     p.add_argument("--budget", choices=sorted(BUDGETS), default="cpu",
                    help="cpu: the demo policy (cpu-demo preset), 1 thread x 2 jobs; gpu: the small policy on CUDA")
     p.add_argument("--out", type=Path, help="output directory (default: outputs/reproduce/<suite>-<budget>)")
-    p.add_argument("--tasks", action="append", metavar="A,B", help=f"only these tasks ({', '.join(SUITES['nonmarkov'])})")
+    p.add_argument("--tasks", action="append", metavar="A,B",
+                   help=f"only these tasks ({', '.join(SUITES['nonmarkov'])})")
     p.add_argument("--only", action="append", metavar="RUN,RUN", help="only these runs (e.g. single,contextvla)")
     p.add_argument("--episodes", type=int, help="demonstrations per task (budget default)")
     p.add_argument("--steps", type=int, help="training steps per run (budget default)")

@@ -181,7 +181,8 @@ def run_flops(preset: str = "pi0", *, frames: int = 8, views: int = 2, batch: in
             continue
         log(f"  train step {name}")
         result["train"][name] = train_row(_policy(cfg, dtype), train_batch)
-    result["config"] = {"num_layers": base.num_layers, "compress_layer": n, "tokens_per_frame": context.frame_tokens(base),
+    result["config"] = {"num_layers": base.num_layers, "compress_layer": n,
+                        "tokens_per_frame": context.frame_tokens(base),
                         "vision_layers": base.backbone.vision.num_hidden_layers,
                         "mem_temporal_every": base.mem_temporal_every,
                         "num_inference_steps": base.num_inference_steps, "max_text_len": base.max_text_len}

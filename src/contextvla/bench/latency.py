@@ -415,7 +415,8 @@ def format_table(result: dict[str, Any]) -> str:
             pr = res["phase_ratios"]
             lines.append("  prefix (all but the head) speedup vs full: " + ", ".join(
                 f"{k} {v:.2f}x" for k, v in pr["prefix_speedup_vs_full"].items()))
-            lines.append("  head share of the call: " + ", ".join(f"{k} {v:.0%}" for k, v in pr["expert_share"].items()))
+            lines.append("  head share of the call: "
+                         + ", ".join(f"{k} {v:.0%}" for k, v in pr["expert_share"].items()))
     lines.append("paper (Table 5, pi0 on an A100): full 227.2 / contextvla 129.9 / contextvla+cache 96.3 ms")
     return "\n".join(lines)
 

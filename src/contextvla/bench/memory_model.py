@@ -302,7 +302,8 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
         conv = 3 * v.patch_size ** 2 * v.hidden_size
         segs.append(Segment("vision patch embedding", pixels + 2 * conv * (c == 2), 4 * conv))
         segs.append(Segment("vision layer", saved, 4 * siglip_matrix_params(vis),
-                            full * ckpt + _grad_work(tokens, v.hidden_size, v.intermediate_size, c), v.num_hidden_layers))
+                            full * ckpt + _grad_work(tokens, v.hidden_size, v.intermediate_size, c),
+                            v.num_hidden_layers))
         segs.append(Segment("vision post-norm", tokens * (4 * v.hidden_size + 8)))
     if "projector" in train and "vision" in train:
         proj = v.hidden_size * t.hidden_size
@@ -338,7 +339,7 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
     # forward order; backward reaches the blocks in reverse: a layer's gradients are allocated at its last
     # block in forward order (the current stream), its weight copies are freed at its first (the past stream)
     first_use = {}
-    for j, (name, layer, tokens, keys, last) in enumerate(plan["blocks"]):
+    for j, (_, layer, _, _, _) in enumerate(plan["blocks"]):
         first_use.setdefault(layer, j)
     last_use = {layer: j for j, (_, layer, *_rest) in enumerate(plan["blocks"])}
     for j, (name, layer, tokens, keys, last) in enumerate(plan["blocks"]):
@@ -370,7 +371,8 @@ def segments(s: Setup) -> tuple[list[Segment], int]:
             segs.append(Segment(f"expert block {i}", full_copies, e_grads, work))
     w, a, h = e.hidden_size, cfg.max_action_dim, cfg.action_horizon
     # action_in_proj, the time MLP (cat, silu), the final norm, action_out_proj; their weight copies under autocast
-    io = b * (h * (c * a + 4 * c * w + c * w) + l_exp * (4 * w * (2 if e_kind == "train" else 1) + 4) + c * cfg.max_state_dim)
+    io = b * (h * (c * a + 4 * c * w + c * w) + l_exp * (4 * w * (2 if e_kind == "train" else 1) + 4)
+              + c * cfg.max_state_dim)
     io += 2 * (a * w + 3 * w * w + w * a + cfg.max_state_dim * w) * (c == 2)
     segs.append(Segment("expert input / output projections", io, 4 * (3 * w * w + 2 * a * w)))
     return segs, forward_work

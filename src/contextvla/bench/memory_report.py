@@ -155,7 +155,8 @@ def plot(result: dict[str, Any], path: Path) -> Path:
             pts = ([(1, single[0])] if single else []) + pts
             if pts:
                 xs = [p[0] for p in pts]
-                series = [("tensor_step_mb", "live tensors", "#2ca02c", "o"), ("model_tensor_step_mb", "model", "black", "x"),
+                series = [("tensor_step_mb", "live tensors", "#2ca02c", "o"),
+                          ("model_tensor_step_mb", "model", "black", "x"),
                           ("measured_step_mb", "RSS growth", "#bbbbbb", "s")]
                 for key, label, color, marker in series:
                     if all(p[1].get(key) is not None for p in pts):
@@ -194,7 +195,8 @@ def run_memory(preset: str = "pi0", *, measured: Sequence[str | Path] = (), fram
 def format_table(result: dict[str, Any]) -> str:
     lines = [f"pi0 fine-tuning memory, GPU bf16 (model), {result['frames']} frames x {result['views']} views; "
              f"peak GiB at batch 1 / 4; largest batch within {result['budget_gb']:.0f} GB",
-             "| regime | mode | ckpt | trainable | weights | AdamW | activations (b1) | peak b1 | peak b4 | max batch |",
+             "| regime | mode | ckpt | trainable | weights | AdamW | activations (b1) | peak b1 | peak b4 "
+             "| max batch |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["gpu_table"]:
         lines.append(f"| {r['regime']} | {r['mode']} | {'on' if r['checkpointing'] else 'off'} | "
@@ -202,17 +204,18 @@ def format_table(result: dict[str, Any]) -> str:
                      f"{r['activations_gb']:.1f} | {r['peak_gb_b1']:.1f} | {r['peak_gb_b4']:.1f} | "
                      f"{r['max_batch_within_budget']} |")
     if result["measured"]:
-        lines += ["", "measured vs model, GiB the step adds: live tensors (what a GPU allocator provides) and, on a CPU, "
-                  "peak RSS growth; saved = bytes autograd saved",
+        lines += ["", "measured vs model, GiB the step adds: live tensors (what a GPU allocator provides) and, "
+                  "on a CPU, peak RSS growth; saved = bytes autograd saved",
                   "| file | row | frames | ms/step | tensors | model | ratio | RSS growth | model | ratio | saved | "
                   "model saved | ratio |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for m in result["measured"]:
-            def g(key: str) -> str:
+            def g(key: str, m: dict = m) -> str:
                 return "" if m.get(key) is None else f"{m[key] / 1024:.2f}"
 
             lines.append(f"| {m['file']} | {m['row']} | {m['frames']} | {m['median_ms'] or float('nan'):.0f} | "
-                         f"{g('tensor_step_mb')} | {g('model_tensor_step_mb')} | {m.get('tensor_ratio', math.nan):.2f} | "
+                         f"{g('tensor_step_mb')} | {g('model_tensor_step_mb')} | "
+                         f"{m.get('tensor_ratio', math.nan):.2f} | "
                          f"{g('measured_step_mb')} | {g('model_step_mb')} | {m.get('step_ratio', math.nan):.2f} | "
                          f"{g('saved_mb')} | {g('model_saved_mb')} | {m.get('saved_ratio', math.nan):.3f} |")
     return "\n".join(lines)

@@ -31,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     ver.add_argument("--limit", type=int, default=200, help="problems printed (default 200; the JSON has all)")
     ann = sub.add_parser("annotate", help="declare the dataset's conventions in its meta/info.json")
     ann.add_argument("root", help="local dataset directory")
-    ann.add_argument("--image-orientation", help="how images are stored: upright (row 0 = top of the scene), rot180, ...")
+    ann.add_argument("--image-orientation",
+                     help="how images are stored: upright (row 0 = top of the scene), rot180, ...")
     ann.add_argument("--gripper", choices=GRIPPER_VALUES, help="what a gripper action of +1 does")
     ann.add_argument("--action-space", help="what actions are, e.g. ee_pos_abs, ee_delta, joint_pos_abs")
     ann.add_argument("--force", action="store_true", help="replace values the dataset already declares")

@@ -90,7 +90,8 @@ def annotate(root: str | Path, values: Mapping[str, Any], *, force: bool = False
     info = fmt.load_info(root)  # validates the dataset layout and version
     given = _given(values)
     if not given:
-        raise ValueError(f"nothing to annotate: give at least one of {['--' + k.replace('_', '-') for k in CONVENTION_KEYS]}")
+        flags = ["--" + k.replace("_", "-") for k in CONVENTION_KEYS]
+        raise ValueError(f"nothing to annotate: give at least one of {flags}")
     extra = info.get(fmt.EXTRA_KEY) or {}
     extra["conventions"] = _merged(extra.get("conventions") or {}, given, str(root / fmt.INFO_PATH), force)
     info[fmt.EXTRA_KEY] = extra

@@ -102,7 +102,8 @@ class DatasetMeta:
             col = table.column(c)
             self.episodes[c] = col.to_pylist() if c == "tasks" else column_to_numpy(col)
         order = np.argsort(self.episodes["episode_index"], kind="stable")
-        self.episodes = {k: ([v[i] for i in order] if isinstance(v, list) else v[order]) for k, v in self.episodes.items()}
+        self.episodes = {k: ([v[i] for i in order] if isinstance(v, list) else v[order])
+                         for k, v in self.episodes.items()}
         self._episode_table = table
         self.tasks = self._load_tasks()
         stats_path = self.root / fmt.STATS_PATH

@@ -245,8 +245,9 @@ class _Check:
         self.episodes = [seen[e] for e in sorted(seen)]
         gaps = sorted(set(range(max(count) + 1)) - set(count))
         if gaps or min(count) < 0:
-            self.add("error", f"episode indices are not 0..{len(count) - 1}: episode(s) {format_ranges(gaps)} missing from "
-                     "meta/episodes (LeRobot's reader indexes episodes by position; re-index them)", episodes=None)
+            self.add("error", f"episode indices are not 0..{len(count) - 1}: episode(s) {format_ranges(gaps)} "
+                     "missing from meta/episodes (LeRobot's reader indexes episodes by position; re-index them)",
+                     episodes=None)
         total = self.info.get("total_episodes")
         if total != len(self.episodes):
             self.add("error", f"total_episodes is {total}, meta/episodes lists {len(self.episodes)}", file=info_path)
@@ -471,8 +472,8 @@ class _Check:
                          episodes=[e], frame=errs[0], **where)
             bad = [f - start for f in frames if f in corrupt]
             if bad:
-                self.add("error", f"frame(s) {format_ranges(bad)} decoded with corrupt data (FFmpeg's corrupt flag; the "
-                         "frames after them until the next keyframe may be wrong too)", episodes=[e], frame=bad[0],
+                self.add("error", f"frame(s) {format_ranges(bad)} decoded with corrupt data (FFmpeg's corrupt flag; "
+                         "the frames after them until the next keyframe may be wrong too)", episodes=[e], frame=bad[0],
                          **where)
             missing = [f - start for f in frames if f not in seen and f not in failed]
             if missing:

@@ -46,7 +46,8 @@ class MultiFrameDataset(Dataset):
                  action_key: str = fmt.ACTION_KEY, episodes: Sequence[int] | None = None,
                  image_size: tuple[int, int] | None = None, tolerance_s: float = 1e-4,
                  revision: str | None = None, meta: DatasetMeta | None = None, cache_frames: bool = False):
-        self.num_frames, self.frame_stride, self.action_horizon = int(num_frames), int(frame_stride), int(action_horizon)
+        self.num_frames, self.frame_stride = int(num_frames), int(frame_stride)
+        self.action_horizon = int(action_horizon)
         self._frame_deltas = frame_deltas(self.num_frames, self.frame_stride)
         self._chunk_deltas = chunk_deltas(self.action_horizon)
         meta = meta if meta is not None else DatasetMeta(root_or_repo, revision)

@@ -195,7 +195,8 @@ class LeRobotWriter:
         if ft["dtype"] == "video":
             h, w, c = ft["shape"]
             if arr.shape != (length, h, w, c):
-                raise ValueError(f"episode {ep_index}: {key!r} has shape {arr.shape}, expected ({length}, {h}, {w}, {c})")
+                raise ValueError(f"episode {ep_index}: {key!r} has shape {arr.shape}, "
+                                 f"expected ({length}, {h}, {w}, {c})")
             if arr.dtype != np.uint8:
                 if not np.issubdtype(arr.dtype, np.floating):
                     raise ValueError(f"episode {ep_index}: {key!r} must be uint8 or float in [0, 1], got {arr.dtype}")
@@ -276,7 +277,7 @@ class LeRobotWriter:
             if self._data_writer is not None:
                 self._data_writer.close()
                 self._data_writer = None
-            for key, writer in self._video_writer.items():
+            for writer in self._video_writer.values():
                 if writer is not None:
                     writer.close()
             self._write_episodes()

@@ -67,7 +67,8 @@ def _delay(text: str) -> int | str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--task",
-                       help="built-in task (pnp-twice, cover-stack, clench, pick-place, cue-place) or libero_<suite>[:<task id>]")
+                       help="built-in task (pnp-twice, cover-stack, clench, pick-place, cue-place) "
+                            "or libero_<suite>[:<task id>]")
     where.add_argument("--env", metavar="MODULE:CALLABLE",
                        help="your own env: package.module:callable returning a gymnasium env that follows "
                             "docs/CONTRACTS.md (called with the --env-arg values as keyword arguments)")

@@ -297,10 +297,11 @@ def evaluate(
     checkpoint directory), or a factory ``(env) -> policy``. ``env``: a CONTRACTS.md env, a task
     name for :func:`make_env` (with ``env_kwargs``), or a factory ``() -> env``; an env created here
     is closed at the end. ``policy_kwargs`` go to :func:`~contextvla.eval.policies.load_policy` for a
-    spec string (``nn:`` options, checkpoint config overrides such as ``n_action_steps``). ``video_cameras``: ``"front"``, a comma-separated list, or ``"all"``
-    (side by side); ``video_size``: pixel height of each camera in the videos (rendered larger than the
-    policy's input when the env can, with the step and the task's progress written on it; 0 = the
-    observations as the policy sees them). ``check=False`` skips the convention/compatibility checks. Files go to
+    spec string (``nn:`` options, checkpoint config overrides such as ``n_action_steps``).
+    ``video_cameras``: ``"front"``, a comma-separated list, or ``"all"`` (side by side);
+    ``video_size``: pixel height of each camera in the videos (rendered larger than the policy's input
+    when the env can, with the step and the task's progress written on it; 0 = the observations as the
+    policy sees them). ``check=False`` skips the convention/compatibility checks. Files go to
     ``out_dir`` when given.
 
     ``strategy``: ``"sync"`` (the world waits while a chunk is computed: ``select_action`` every

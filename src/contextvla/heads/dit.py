@@ -115,7 +115,10 @@ class Attention(nn.Module):
                 key_valid: torch.Tensor | None = None) -> torch.Tensor:
         ctx = x if ctx is None else ctx
         b, lq, dim = x.shape
-        split = lambda y: y.view(b, y.shape[1], self.heads, -1).transpose(1, 2)
+
+        def split(y: torch.Tensor) -> torch.Tensor:
+            return y.view(b, y.shape[1], self.heads, -1).transpose(1, 2)
+
         mask = None if key_valid is None else key_valid[:, None, None, :]
         out = F.scaled_dot_product_attention(split(self.q(x)), split(self.k(ctx)), split(self.v(ctx)), attn_mask=mask)
         return self.o(out.transpose(1, 2).reshape(b, lq, dim))
@@ -211,7 +214,8 @@ class DiTHead(ActionHead):
         if e.shape != (b,):
             raise ValueError(f"embodiment_id: expected shape ({b},), got {tuple(e.shape)}")
         if bool(((e < 0) | (e >= self.cfg.dit.num_embodiments)).any()):
-            raise ValueError(f"embodiment_id {e.tolist()} outside [0, dit.num_embodiments={self.cfg.dit.num_embodiments})")
+            raise ValueError(f"embodiment_id {e.tolist()} outside "
+                             f"[0, dit.num_embodiments={self.cfg.dit.num_embodiments})")
         return e
 
     # ------------------------------------------------------------------------------------------

@@ -279,7 +279,8 @@ class FASTHead(ActionHead):
                 nxt = torch.where(done, torch.full_like(done, self.eos_id, dtype=torch.long), logits.argmax(-1))
                 t = self.top_id - nxt
                 is_fast = (t >= 0) & (t < self._code_len.numel())
-                remaining = remaining - torch.where(is_fast, self._code_len.to(device)[t.clamp(0, self._code_len.numel() - 1)], 0)
+                code_len = self._code_len.to(device)[t.clamp(0, self._code_len.numel() - 1)]
+                remaining = remaining - torch.where(is_fast, code_len, 0)
                 done = done | (nxt == self.end_id) | (nxt == self.eos_id)
             out.append(nxt)
             if s + 1 == steps or (forced is None and bool(done.all())):

@@ -27,11 +27,11 @@ Timeline (frame_stride s, a call every N = n_action_steps control steps, a frame
   tower up to its first space-time layer (``context.memory_features``), the prepared past is the
   past frames' keys/values at the space-time layers (``context.memory_past``), and the call runs
   the current frame through the rest of the tower attending to them (``context.memory_current``),
-  then the VLM on [current frame, text] as ``single`` does. ``full`` on PaliGemma attends bidirectionally over every frame, the
-  current one and the text, so its past cannot be computed before the current frame: the wrapper
-  says so (a warning at construction, ``caches_past`` False, ``timings["past_cached"]`` False)
-  and runs every call's window jointly (``context.encode_joint``), keeping only each frame's
-  image tokens (the vision tower sees each frame once either way).
+  then the VLM on [current frame, text] as ``single`` does. ``full`` on PaliGemma attends
+  bidirectionally over every frame, the current one and the text, so its past cannot be computed
+  before the current frame: the wrapper says so (a warning at construction, ``caches_past`` False,
+  ``timings["past_cached"]`` False) and runs every call's window jointly (``context.encode_joint``),
+  keeping only each frame's image tokens (the vision tower sees each frame once either way).
 
 Asynchronous calls (``begin_chunk``, used by ``inference.realtime.RealTimeRunner``): the call is
 split in two. ``begin_chunk(obs)`` runs on the caller's (control) thread: it pushes the frame and

@@ -5,7 +5,8 @@
   majority baseline, the success with ``m`` unattendable).
 - :func:`plot`: ``inspect.png``: one panel per query kind (current frame, text, action expert)
   with a bar per head for each block >= n, the uniform share as a black tick over each block and
-  the heads' mean as a multiple of it ("x1.02"), and a probe panel (accuracy and balanced accuracy per feature; the majority baseline dashed).
+  the heads' mean as a multiple of it ("x1.02"), and a probe panel (accuracy and balanced accuracy
+  per feature; the majority baseline dashed).
 """
 
 from __future__ import annotations

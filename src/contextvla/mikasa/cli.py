@@ -74,8 +74,8 @@ def _probe(args) -> int:
 
     def show(rec):
         if rec["kind"] == "probe":
-            print(f"{rec['env_id']:42s} {rec['status']:5s} {rec.get('total_s', 0):6.1f} s  {rec.get('error', '')[:110]}",
-                  flush=True)
+            print(f"{rec['env_id']:42s} {rec['status']:5s} {rec.get('total_s', 0):6.1f} s  "
+                  f"{rec.get('error', '')[:110]}", flush=True)
 
     recs = runner.supervise(ids, lambda left: [*left, *extra], module="probe", idle_timeout=args.idle_timeout,
                             item_of=lambda r: r.get("env_id") if r["kind"] == "probe" else None,

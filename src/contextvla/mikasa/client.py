@@ -58,7 +58,8 @@ def check_metadata(md: dict, env, image_size: int, camera_map: dict[str, str]) -
         a, b = env_conv.get(key), pol_conv.get(key)
         if a is None or b is None:
             continue
-        same = float(a) == float(b) if key == "fps" else str(a).replace(" ", "").lower() == str(b).replace(" ", "").lower()
+        same = (float(a) == float(b) if key == "fps"
+                else str(a).replace(" ", "").lower() == str(b).replace(" ", "").lower())
         if not same:
             problems.append(f"conventions.{key}: env {env.env_id} declares {a!r}, the policy {b!r}")
     if problems:

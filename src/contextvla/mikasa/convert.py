@@ -64,7 +64,8 @@ def write_dataset(paths: Sequence[str | Path], out: str | Path, *, overwrite: bo
             writer.add_episode({"observation.images.front": ep["front"], "observation.images.wrist": ep["wrist"],
                                 "observation.state": ep["state"].astype(np.float32),
                                 "action": ep["action"].astype(np.float32)}, task=str(ep["task"]))
-            summary["episodes"].append({"env_id": str(ep["env_id"]), "seed": int(ep["seed"]), "length": len(ep["action"]),
+            summary["episodes"].append({"env_id": str(ep["env_id"]), "seed": int(ep["seed"]),
+                                        "length": len(ep["action"]),
                                         "state_max_diff": float(ep.get("state_max_diff", np.nan))})
         env_ids = sorted({e["env_id"] for e in summary["episodes"]})
         summary["env_ids"] = env_ids

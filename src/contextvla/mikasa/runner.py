@@ -168,12 +168,13 @@ def supervise(items: Sequence[Any], argv: Callable[[Sequence[Any]], list[str]], 
         stop: list[str] = []
 
         def seen(rec: dict[str, Any]) -> None:
+            # called by run_side within this iteration: the lists are this iteration's
             if rec["kind"] != "step" and item_of(rec) is not None:
-                finished.append(rec)
-            if abort is not None and rec["kind"] != "step" and not stop:
+                finished.append(rec)  # noqa: B023
+            if abort is not None and rec["kind"] != "step" and not stop:  # noqa: B023
                 why = abort(rec)
                 if why:
-                    stop.append(why)
+                    stop.append(why)  # noqa: B023
             if on_record is not None:
                 on_record(rec)
 

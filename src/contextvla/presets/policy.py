@@ -44,7 +44,8 @@ def _small() -> dict[str, Any]:
     # A few million parameters, 64 px images with 16 px patches (16 tokens per view): trains on 2 CPU cores.
     return dict(
         backbone=dict(
-            vision=dict(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4, patch_size=16),
+            vision=dict(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
+                        patch_size=16),
             text=dict(hidden_size=128, intermediate_size=512, num_hidden_layers=6, num_attention_heads=4,
                       num_key_value_heads=1, head_dim=32),
             vocab_size=1024,
@@ -205,5 +206,5 @@ def _qwen_3b() -> dict[str, Any]:
     )
 
 
-PRESETS = {"tiny": _tiny, "demo": _demo, "deep": _deep, "small": _small, "cpu-small": _small, "pi0": _pi0, "qwen_tiny": _qwen_tiny,
-           "qwen_3b": _qwen_3b}
+PRESETS = {"tiny": _tiny, "demo": _demo, "deep": _deep, "small": _small, "cpu-small": _small, "pi0": _pi0,
+           "qwen_tiny": _qwen_tiny, "qwen_3b": _qwen_3b}

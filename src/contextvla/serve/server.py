@@ -12,10 +12,11 @@ Protocol (what ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` s
    reply is one binary frame ``{"actions": float32 (H, action_dim) un-normalized,
    "server_timing": {...}, "frames_seen": int}`` (plus ``"warning": str`` when something looks
    wrong, e.g. skipped frames; ``"request_id"`` when the message carried one: any string or int, echoed
-   so a client can match replies to requests, also in error replies). ``server_timing``: ``queue_ms`` (waiting for a worker thread),
-   ``infer_ms`` (the policy), ``total_ms`` (receipt to reply), ``prev_total_ms`` (the previous
-   message's receipt-to-sent time, as openpi), and with the streaming cache ``critical_ms``,
-   ``waited_ms``, ``prepare_ms``, ``cache_hit`` (see ``contextvla.inference.StreamingPolicy``).
+   so a client can match replies to requests, also in error replies). ``server_timing``: ``queue_ms``
+   (waiting for a worker thread), ``infer_ms`` (the policy), ``total_ms`` (receipt to reply),
+   ``prev_total_ms`` (the previous message's receipt-to-sent time, as openpi), and with the
+   streaming cache ``critical_ms``, ``waited_ms``, ``prepare_ms``, ``cache_hit`` (see
+   ``contextvla.inference.StreamingPolicy``).
 4. ``GET /healthz`` answers ``200 OK`` (no API key needed); ``GET /metadata`` answers
    the metadata as JSON (API key needed when one is configured).
 5. Optional, for clients that execute chunks asynchronously: an ``"rtc"`` field (the previous
@@ -297,7 +298,8 @@ class PolicyServer:
         self.max_message_bytes = max_message_bytes
         self.mapping = mapping or ObservationMapping.default(self.config.cameras, default_prompt=default_prompt)
         if tuple(self.mapping.cameras) != tuple(self.config.cameras):
-            raise ValueError(f"mapping cameras {list(self.mapping.cameras)} != policy cameras {list(self.config.cameras)}")
+            raise ValueError(f"mapping cameras {list(self.mapping.cameras)} != policy cameras "
+                             f"{list(self.config.cameras)}")
         self.history = history
         self.seed = seed
         self.use_cache = use_cache

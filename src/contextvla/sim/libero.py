@@ -101,7 +101,8 @@ def parse_name(name: str) -> tuple[str, int]:
     try:
         return suite, int(task) if task else 0
     except ValueError:
-        raise ValueError(f"LIBERO task name {name!r}: expected '<suite>[:<task index>]', e.g. 'libero_spatial:3'") from None
+        raise ValueError(f"LIBERO task name {name!r}: expected '<suite>[:<task index>]', "
+                         "e.g. 'libero_spatial:3'") from None
 
 
 def _quiet():

@@ -18,8 +18,8 @@ Signals: ``partial_success`` = the cube was placed on B (resting on plate B, rel
 Single-frame ambiguities (identical frames, different expert actions):
 1. **Start vs end above A**: "cube on A, open gripper hovering 10 cm above it" is the frame at
    the end of the expert's 3-step pause above the cube before the first grasp (expert action:
-   descend) and every frame of the final hold (action: stay). The cube's start offset and the final drop point have the same distribution, so the
-   cube's position does not tell them apart.
+   descend) and every frame of the final hold (action: stay). The cube's start offset and the final
+   drop point have the same distribution, so the cube's position does not tell them apart.
 2. **Transport direction**: "cube in the closed gripper at carry height between the plates" occurs
    on the way A -> B (action: move +x) and on the way B -> A (action: move -x) at the same height,
    speed and (in distribution) the same y.

@@ -194,7 +194,8 @@ class Scene:
         self._contact.append('<exclude body1="finger_left" body2="finger_right"/>')
 
     def add_front_camera(self, pos=(0.0, -0.42, 0.40), target=(0.0, 0.03, 0.02), fovy: float = 45) -> None:
-        self._world.append(f'<camera name="front" pos="{_fmt(pos)}" xyaxes="{look_at_xyaxes(pos, target)}" fovy="{fovy}"/>')
+        axes = look_at_xyaxes(pos, target)
+        self._world.append(f'<camera name="front" pos="{_fmt(pos)}" xyaxes="{axes}" fovy="{fovy}"/>')
 
     # ------------------------------------------------------------------ output
     def to_xml(self) -> str:

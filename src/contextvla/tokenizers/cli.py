@@ -38,8 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vocab-size", type=int, default=1024, help="BPE vocabulary size (default 1024)")
     parser.add_argument("--scale", type=float, default=10.0, help="DCT coefficient scale before rounding (default 10)")
     parser.add_argument("--out", required=True, help="directory for tokenizer.json, fast_config.json, fit_report.json")
-    parser.add_argument("--max-chunks", type=int, default=None, help="fit on a random subset of at most N chunks (BPE training needs ~120 bytes per coefficient: "
-                        "N*H*D*120 B; default: all chunks)")
+    parser.add_argument("--max-chunks", type=int, default=None,
+                        help="fit on a random subset of at most N chunks (BPE training needs ~120 bytes per "
+                             "coefficient: N*H*D*120 B; default: all chunks)")
     parser.add_argument("--norm", choices=NORMS, default="quantile",
                         help="action normalization, the policy's normalization['action'] (default quantile)")
     parser.add_argument("--norm-style", choices=STYLES, default="openpi",
@@ -70,7 +71,8 @@ def _column_to_array(column: Any, name: str) -> np.ndarray:
         if not pa.types.is_fixed_size_list(arr.type):
             lengths = arr.value_lengths().to_numpy(zero_copy_only=False)
             if np.any(lengths != out.shape[1]):
-                raise ValueError(f"column {name!r}: rows have different lengths ({int(lengths.min())}..{int(lengths.max())})")
+                raise ValueError(f"column {name!r}: rows have different lengths "
+                                 f"({int(lengths.min())}..{int(lengths.max())})")
         return out
     return arr.to_numpy(zero_copy_only=False).astype(np.float64).reshape(n, 1)
 
@@ -272,6 +274,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  compression ratio {evaluation['compression_ratio']:.2f} "
           f"({evaluation['tokens_per_chunk']['mean']:.1f} tokens per chunk of {tok.num_coefficients} values)")
     print(f"  round trip on {evaluation['chunks']} chunks: max abs error {rt['max_abs_error']:.4f}, "
-          f"rmse {rt['rmse']:.4f}, max chunk L2 {rt['max_chunk_l2_error']:.4f} (bound {rt['chunk_l2_error_bound']:.4f})")
+          f"rmse {rt['rmse']:.4f}, max chunk L2 {rt['max_chunk_l2_error']:.4f} "
+          f"(bound {rt['chunk_l2_error_bound']:.4f})")
     print(f"  saved to {out} ({REPORT_FILE})")
     return 0

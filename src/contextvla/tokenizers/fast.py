@@ -292,7 +292,10 @@ class FASTTokenizer:
         _, batched = self._check_chunks(chunk)
         codes = self.coefficient_codes(chunk, clip=clip)
         texts = [_codes_to_string(row) for row in codes]
-        ids = [list(e.ids) for e in self._bpe.encode_batch(texts)] if len(texts) > 1 else [list(self._bpe.encode(texts[0]).ids)]
+        if len(texts) > 1:
+            ids = [list(e.ids) for e in self._bpe.encode_batch(texts)]
+        else:
+            ids = [list(self._bpe.encode(texts[0]).ids)]
         return ids if batched else ids[0]
 
     # ------------------------------------------------------------------ decode
@@ -308,7 +311,8 @@ class FASTTokenizer:
         if hasattr(tokens, "tolist"):  # numpy arrays, torch tensors
             tokens = tokens.tolist()
         if isinstance(tokens, (str, bytes)) or not isinstance(tokens, Iterable):
-            raise FASTDecodeError(f"expected a 1-D sequence of token ids, got {type(tokens).__name__}", "not_a_sequence")
+            raise FASTDecodeError(f"expected a 1-D sequence of token ids, got {type(tokens).__name__}",
+                                  "not_a_sequence")
         ids = list(tokens)
         pieces: list[np.ndarray] = []
         for pos, t in enumerate(ids):
@@ -322,7 +326,8 @@ class FASTTokenizer:
             t = int(t)
             if not 0 <= t < self.num_tokens:
                 where = "negative" if t < 0 else (
-                    f">= vocab_size {self.vocab_size}" if t >= self.vocab_size else f"not learned (only {self.num_tokens} tokens)"
+                    f">= vocab_size {self.vocab_size}" if t >= self.vocab_size
+                    else f"not learned (only {self.num_tokens} tokens)"
                 )
                 raise FASTDecodeError(f"unknown token id {t} at position {pos}: {where}", "unknown_id")
             pieces.append(self._id_codes[t])
@@ -342,7 +347,8 @@ class FASTTokenizer:
         if f.ndim == 2 and f.shape[0] >= 1:
             f = f[-1]
         if f.shape != (self.action_dim,):
-            raise ValueError(f"fallback must have shape ({self.action_dim},) or (T, {self.action_dim}), got {np.shape(fallback)}")
+            raise ValueError(f"fallback must have shape ({self.action_dim},) or (T, {self.action_dim}), "
+                             f"got {np.shape(fallback)}")
         return np.repeat(f[None], self.action_horizon, axis=0)
 
     def decode(self, tokens: Any, *, on_error: str = "raise", fallback: Any = None) -> tuple[np.ndarray, bool]:

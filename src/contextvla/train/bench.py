@@ -9,7 +9,8 @@ windows, workers, per-process batch, model, precision) in a temporary run direct
   ``warmup_steps``), as steps/s and samples/s.
 
 ``loader_over_train`` = loader samples/s / train samples/s, both per process (a process's loader
-must supply ``batch_size / world_size`` samples per step); below 1 the GPU/CPU would wait for data. Without ``dataset.path`` a synthetic dataset shaped for the policy (its cameras, image size,
+must supply ``batch_size / world_size`` samples per step); below 1 the GPU/CPU would wait for data.
+Without ``dataset.path`` a synthetic dataset shaped for the policy (its cameras, image size,
 state/action dims) is written to a temporary directory. Returns a JSON-able dict.
 """
 
@@ -31,7 +32,9 @@ def _as_config(config: Any, overrides: Any = ()):
     from .config import TrainConfig, load_config, resolve_dict
 
     if isinstance(config, TrainConfig):
-        return copy.deepcopy(config) if not overrides else TrainConfig.from_dict(resolve_dict(config.to_dict(), overrides))
+        if not overrides:
+            return copy.deepcopy(config)
+        return TrainConfig.from_dict(resolve_dict(config.to_dict(), overrides))
     if isinstance(config, dict):
         return TrainConfig.from_dict(resolve_dict(config, overrides))
     return load_config(config, overrides)

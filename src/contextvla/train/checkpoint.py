@@ -119,8 +119,8 @@ def select_resume(resume: bool | str | Path | None, run_dir: Path) -> tuple[Path
                 what = "; ".join(f"{p.name}: {', '.join(probs[:3])}" for p, probs in damaged)
                 notes.append(f"--resume: the latest checkpoint{'s' if len(damaged) > 1 else ''} "
                              f"{', '.join(str(p) for p, _ in damaged)} {'are' if len(damaged) > 1 else 'is'} damaged "
-                             f"({what}); resuming from {ckpt} (step {_step_of(ckpt)}), the newest good one; the damaged "
-                             f"one(s) are moved to {DAMAGED_PREFIX}<name> next to it")
+                             f"({what}); resuming from {ckpt} (step {_step_of(ckpt)}), the newest good one; "
+                             f"the damaged one(s) are moved to {DAMAGED_PREFIX}<name> next to it")
             return ckpt, notes, [p for p, _ in damaged]
         damaged.append((ckpt, problems))
     raise ValueError(f"--resume: every checkpoint of {run} is damaged: "
@@ -217,7 +217,8 @@ def clean_stale(run_dir: str | Path) -> None:
 
 def rng_state() -> dict[str, Any]:
     name, keys, pos, has_gauss, cached = np.random.get_state()
-    state = {"python": random.getstate(), "numpy": (name, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached),
+    state = {"python": random.getstate(),
+             "numpy": (name, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached),
              "torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         state["cuda"] = torch.cuda.get_rng_state_all()

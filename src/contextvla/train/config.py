@@ -169,7 +169,8 @@ class DistributedConfig:
     # Modules that become FSDP units: whole decoder blocks (backbones/blocks.DecoderBlock, one module call
     # per block, so the unit's hooks fire around it) and the vision layers; everything else is the root unit.
     # Names absent from the model are skipped (the default covers the PaliGemma and Qwen2.5-VL backbones).
-    fsdp_wrap: list[str] = field(default_factory=lambda: ["DecoderBlock", "SiglipEncoderLayer", "Qwen2_5_VLVisionBlock"])
+    fsdp_wrap: list[str] = field(
+        default_factory=lambda: ["DecoderBlock", "SiglipEncoderLayer", "Qwen2_5_VLVisionBlock"])
     fsdp_cpu_offload: bool = False
 
 

@@ -67,7 +67,8 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
     if not keep:
         raise TrainError(head + f"every one of the {len(wanted)} episode(s) has errors: nothing left to train on")
     lines = [p.line() for p in report.errors if set(p.episodes or []) & set(bad)]
-    shown = "".join(f"\n  {line}" for line in lines[:20]) + (f"\n  ... and {len(lines) - 20} more" if len(lines) > 20 else "")
+    shown = "".join(f"\n  {line}" for line in lines[:20])
+    shown += f"\n  ... and {len(lines) - 20} more" if len(lines) > 20 else ""
     return keep, [f"dataset.skip_bad_episodes: training on {len(keep)} of {len(wanted)} episodes; skipped "
                   f"{len(bad)} with errors: {format_ranges(bad, limit=50)} ({report.summary()}):{shown}"]
 

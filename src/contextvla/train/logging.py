@@ -51,9 +51,11 @@ class TrainLogger:
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self._tb = SummaryWriter(str(self.run_dir / "tensorboard"), purge_step=start_step + 1 if resumed else None)
+                self._tb = SummaryWriter(str(self.run_dir / "tensorboard"),
+                                         purge_step=start_step + 1 if resumed else None)
             except ImportError as e:
-                warnings.warn(f"TensorBoard logging is off: {e} (pip install tensorboard, or logging.tensorboard=false)")
+                warnings.warn(f"TensorBoard logging is off: {e} (pip install tensorboard, or "
+                              "logging.tensorboard=false)")
         if cfg.logging.wandb:
             self._wandb = _init_wandb(self.run_dir, cfg)
         if cfg.logging.progress_bar:
