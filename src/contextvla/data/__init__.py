@@ -9,7 +9,8 @@ from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError, Sa
 from .reader import DatasetMeta, LeRobotDataset, resolve_root
 from .stats import RunningStats, compute_stats
 from .indexing import chunk_deltas, clamp_window, frame_deltas
-from .verify import Report, verify_dataset
+from .verify import verify_dataset
+from .verify_report import Report
 from .windows import MultiFrameDataset
 from .writer import LeRobotWriter
 

@@ -40,7 +40,8 @@ def verify_for_run(cfg: Any, meta: Any, policy_config: Any) -> tuple[list[int] |
     Checks the features the policy reads (its cameras, state, action). Raises :class:`TrainError`
     with the report when the dataset has errors, unless ``dataset.skip_bad_episodes`` can avoid them."""
     from ..data import format as fmt
-    from ..data.verify import format_ranges, verify_dataset
+    from ..data.verify import verify_dataset
+    from ..data.verify_report import format_ranges
 
     d = cfg.dataset
     if not d.verify:
