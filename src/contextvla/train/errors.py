@@ -1,4 +1,4 @@
-"""The errors a training run stops with (``contextvla train`` turns each into a message and an exit code)."""
+"""The errors training stops with (each message says why, and what to change)."""
 
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from .config import TrainConfig
-from .errors import CheckpointWriteError, DataLoadError, NonFiniteLossError, TrainError  # noqa: F401  (re-exported)
+from .errors import TrainError
 
 
 # ----------------------------------------------------------------------------------------------
