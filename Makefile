@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: demo test test-fast install clean lerobot test-lerobot mikasa
+.PHONY: demo test test-fast lint install clean lerobot test-lerobot mikasa
 
 $(STAMP): pyproject.toml Makefile
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or: make PYTHON=python3 ...)"; exit 1; }
@@ -23,7 +23,13 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
-test: $(STAMP)
+# ruff (configured in pyproject.toml) first: CI (.ci/run) runs `make test`.
+RUFF_VERSION ?= 0.17.8
+lint: $(STAMP)
+	$(PIP) install -q "ruff==$(RUFF_VERSION)"
+	$(VENV)/bin/ruff check src tests scripts
+
+test: lint
 	$(PY) -m pytest -q tests
 
 test-fast: $(STAMP)

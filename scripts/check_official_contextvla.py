@@ -186,8 +186,8 @@ def main() -> int:
     commit = subprocess.run(["git", "-C", str(qwen_fast.parent), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip() or "unknown commit"
 
-    from contextvla.weights.qwen import load_checkpoint
     from contextvla.tokenizers.fast import FASTTokenizer, smooth_action_chunks
+    from contextvla.weights.qwen import load_checkpoint
 
     with tempfile.TemporaryDirectory(prefix="official-contextvla-") as tmp:
         work = Path(tmp)

@@ -162,7 +162,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def fsdp_worker(args: argparse.Namespace) -> int:
     """One rank of the FSDP check: 5 trainer steps of the tiny policy with strategy=fsdp."""
-    import torch
 
     from contextvla.train.bench import train_in_memory
 

@@ -3,7 +3,6 @@ import torch
 from contextvla import ContextVLAConfig
 from contextvla.backbones import blocks
 from contextvla.backbones.paligemma import PaliGemmaBackbone
-
 from helpers import library_layer
 
 

@@ -5,7 +5,6 @@ import torch
 
 from contextvla import ContextVLAPolicy, context
 from contextvla.backbones import blocks
-
 from helpers import fixed_noise, library_decoder, library_layer, random_batch, with_changed_frame
 
 

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 
 from contextvla.config import ContextVLAConfig
-from contextvla.data import DatasetFormatError, DatasetMeta, LeRobotDataset, LeRobotWriter, MultiFrameDataset
-from contextvla.data import check_compatible, compatibility_problems
+from contextvla.data import (
+    DatasetFormatError,
+    DatasetMeta,
+    LeRobotDataset,
+    LeRobotWriter,
+    MultiFrameDataset,
+    check_compatible,
+    compatibility_problems,
+)
 from contextvla.data.bench import loader_throughput
 
 CONV = {"image_orientation": "upright", "gripper": "+1=close", "action_space": "ee_pos_abs"}

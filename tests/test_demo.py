@@ -7,7 +7,6 @@ import pytest
 
 from contextvla.apps import demo, experiments
 from contextvla.cli import main
-
 from helpers import InProcessTrain
 
 

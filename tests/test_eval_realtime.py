@@ -121,9 +121,8 @@ def test_cli_strategies_and_delays_on_a_builtin_task(tmp_path, tiny_config, caps
     from contextvla.eval import realtime
 
     monkeypatch.setattr(realtime, "measure_latency_ms", lambda *a, **k: auto_ms)
-    from contextvla.policy import ContextVLAPolicy
-
     from contextvla.config import ConventionsConfig
+    from contextvla.policy import ContextVLAPolicy
 
     conv = ConventionsConfig(image_orientation="upright", gripper="+1=close", action_space="ee_pos_abs", fps=20)
     cfg = tiny_config.replace(image_size=(64, 64), state_dim=4, action_dim=4, max_state_dim=4, max_action_dim=4,

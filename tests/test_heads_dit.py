@@ -5,9 +5,9 @@ over both new heads.)"""
 
 import pytest
 import torch
-from helpers import fixed_noise, random_batch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context
+from helpers import fixed_noise, random_batch
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 import torch
-from helpers import fixed_noise, random_batch, smooth_chunks, with_changed_frame
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context
 from contextvla.heads.fast import TOKENIZER_DIR, FASTHead, discretize_state
 from contextvla.tokenizers.fast import FASTDecodeError, FASTTokenizer
+from helpers import fixed_noise, random_batch, smooth_chunks, with_changed_frame
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 

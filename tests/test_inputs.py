@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import random_batch
 
 from contextvla import ContextVLAPolicy
 from contextvla.inference import StreamingPolicy
 from contextvla.serve.mapping import ObservationError, ObservationMapping, convert_observation
+from helpers import random_batch
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "contextvla"
 KEY_LITERALS = {"observation.images.", "observation.images.{}", "observation.state", "_is_pad"}

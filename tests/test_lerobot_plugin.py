@@ -20,7 +20,8 @@ def test_lerobot_plugin_suite_in_side_env():
     python = ENV / "bin" / "python"
     if not python.is_file():
         pytest.skip(f"no LeRobot 0.6.1 side environment at {ENV} (build it with `make lerobot`; {LEROBOT_VAR} "
-                    f"moves it); the plugin's tests in {PLUGIN_TESTS.relative_to(ROOT)} run there (`make test-lerobot`). "
+                    f"moves it); the plugin's tests in {PLUGIN_TESTS.relative_to(ROOT)} run there "
+                    "(`make test-lerobot`). "
                     "CI does not build it: 45 min from scratch, measured (plugins/lerobot_policy_contextvla/README.md)")
     probe = subprocess.run([str(python), "-c", "import lerobot_policy_contextvla, lerobot; print(lerobot.__version__)"],
                            capture_output=True, text=True, env={**os.environ, "PYTHONPATH": ""})

@@ -10,7 +10,6 @@ from contextvla.bench import train_step
 from contextvla.bench.live_memory import LiveTensorPeak, resident_bytes, resident_tensors
 from contextvla.train.config import TrainConfig, resolve_dict
 from contextvla.train.setup import prepare_for_training
-
 from helpers import random_batch
 
 

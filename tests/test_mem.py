@@ -11,7 +11,6 @@ import torch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context
 from contextvla.backbones import siglip_memory
-
 from helpers import fixed_noise, random_batch, with_changed_frame
 
 

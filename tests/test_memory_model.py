@@ -11,7 +11,6 @@ from contextvla.bench.memory_model import REGIMES, SavedTensors, Setup, estimate
 from contextvla.text import tokenize_prompts
 from contextvla.train.config import TrainConfig, resolve_dict
 from contextvla.train.setup import prepare_for_training
-
 from helpers import random_batch
 
 pytest.importorskip("peft")

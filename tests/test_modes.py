@@ -3,11 +3,11 @@ streaming cache and the latency benchmark follow."""
 
 import pytest
 import torch
-from helpers import fixed_noise, random_batch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context, modes
 from contextvla.inference import StreamingPolicy
 from contextvla.modes import ALL, CAUSAL, CURRENT, JOINT, MEMORY, NATIVE, NONE, SPLIT, TO_N, Mode
+from helpers import fixed_noise, random_batch
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 

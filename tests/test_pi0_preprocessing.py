@@ -6,12 +6,12 @@ The numbers LeRobot 0.6.1 itself computes are compared in ``scripts/check_pi0_pa
 
 import pytest
 import torch
-from helpers import fixed_noise, random_batch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy
 from contextvla.image_resize import resize_with_pad
 from contextvla.normalize import Normalizer
 from contextvla.text import HFTokenizer, tokenize_prompts
+from helpers import fixed_noise, random_batch
 
 NO_NORM = {"observation.state": "identity", "action": "identity"}
 

@@ -6,7 +6,6 @@ import pytest
 import torch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy
-
 from helpers import fixed_noise, random_batch
 
 

@@ -19,13 +19,12 @@ from contextvla import ContextVLAConfig, ContextVLAPolicy
 from contextvla.config import MODES
 from contextvla.weights.pi0 import CheckpointMismatch, cast_like_file, load_paligemma, load_pi0
 from contextvla.weights.pi0_keys import FP32_RULES, map_pi0_key, reference_pi0_key
-
 from helpers import fixed_noise, random_batch
+
 
 @pytest.fixture(scope="module")
 def fast_dir(tmp_path_factory):
     from contextvla.tokenizers.fast import FASTTokenizer
-
     from helpers import smooth_chunks
 
     d = tmp_path_factory.mktemp("fast")

@@ -11,10 +11,9 @@ from transformers import Qwen2_5_VLForConditionalGeneration
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy, context
 from contextvla.backbones import blocks, build_backbone
-from contextvla.weights import qwen as qc
 from contextvla.backbones.qwen2_5_vl import Qwen25VLBackbone, hf_config
 from contextvla.tokenizers.fast import FASTTokenizer
-
+from contextvla.weights import qwen as qc
 from helpers import library_decoder, random_batch, smooth_chunks, with_changed_frame
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}

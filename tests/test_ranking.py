@@ -7,8 +7,8 @@ import json
 import pytest
 
 from contextvla.apps import ranking, ranking_report
-from contextvla.cli import main
 from contextvla.apps.experiments import train_command
+from contextvla.cli import main
 
 
 def _args(**kw):

@@ -10,7 +10,6 @@ import torch
 from contextvla import ContextVLAPolicy
 from contextvla.heads.rtc import RTCInputs
 from contextvla.inference import RealTimeRunner, StreamingPolicy
-
 from helpers import fixed_noise
 
 STEPS = 14

@@ -3,13 +3,13 @@ and checkpoint loading, and the capabilities each part declares instead of being
 
 import pytest
 import torch
-from helpers import fixed_noise, random_batch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy
 from contextvla.backbones import BACKBONES, VISION_MEMORY, backbone_class
 from contextvla.backbones.base import VLMBackbone
 from contextvla.heads import HEADS, head_class
 from contextvla.heads.base import NO_FLOW, ActionHead
+from helpers import fixed_noise, random_batch
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 

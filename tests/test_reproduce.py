@@ -9,11 +9,10 @@ from pathlib import Path
 import pytest
 
 from contextvla.apps import experiments, reproduce
-from contextvla.cli import main
-from contextvla.config import ContextVLAConfig
 from contextvla.apps.experiments import TrainRun, TrainRunError, train_runs
 from contextvla.apps.reproduce import ReproduceError, build_plan, check_plan
-
+from contextvla.cli import main
+from contextvla.config import ContextVLAConfig
 from helpers import InProcessTrain
 
 

@@ -5,11 +5,11 @@ import math
 
 import pytest
 import torch
-from helpers import fixed_noise, random_batch, smooth_chunks
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy
 from contextvla.heads.rtc import RTCGuide, RTCInputs, guidance_weight, guided_velocity, prefix_weights
 from contextvla.tokenizers.fast import FASTTokenizer
+from helpers import fixed_noise, random_batch, smooth_chunks
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 

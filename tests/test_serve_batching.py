@@ -180,7 +180,7 @@ def test_no_leakage_a_robot_is_bitwise_independent_of_the_others_in_its_batch(fa
         g0, gc = torch.Generator().manual_seed(11), torch.Generator().manual_seed(companion_seed)
         sessions = [Session(policy, seed=0 if r == 0 else companion_seed + r, defer=True) for r in range(5)]
         scheduler, chunks = BatchScheduler(window_ms=0), []
-        for t in range(5):
+        for _ in range(5):
             reqs = [Request(s, observation(cfg, g0 if r == 0 else gc, PROMPTS[0], "server"))
                     for r, s in enumerate(sessions)]
             with torch.no_grad():

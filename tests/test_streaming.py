@@ -5,7 +5,6 @@ import torch
 
 from contextvla import ContextVLAPolicy, context
 from contextvla.inference import StreamingPolicy
-
 from helpers import fixed_noise
 
 MODES = ["single", "full", "full_causal", "contextvla", "drop", "mem"]

@@ -129,6 +129,7 @@ def test_dataset_conventions_travel_into_the_checkpoint(tmp_path):
 def test_fine_tune_from_a_pi0_checkpoint(dataset, tmp_path):
     """init_from="pi0:<dir>": released pi0 weights (LeRobot layout) in contextvla mode, on our dataset."""
     from safetensors.torch import load_file
+
     from test_pretrained import write_pi0
 
     write_pi0(tmp_path / "pi0", seed=3)
@@ -149,9 +150,8 @@ def test_fine_tune_from_a_pi0_checkpoint(dataset, tmp_path):
 @pytest.mark.parametrize("head", ["flow", "fast", "dit"])
 def test_every_head_trains_through_the_same_switch(dataset, tmp_path, head):
     """`policy.action_head=flow|fast|dit` on the same dataset and trainer; the result reloads and predicts."""
-    from helpers import smooth_chunks
-
     from contextvla.tokenizers import FASTTokenizer
+    from helpers import smooth_chunks
 
     extra = []
     if head == "fast":
@@ -174,9 +174,8 @@ def test_every_head_trains_through_the_same_switch(dataset, tmp_path, head):
 def test_mem_fine_tunes_from_a_pi0_checkpoint_with_checkpointing(dataset, tmp_path):
     """mode="mem" through the same trainer: pi0 weights load with no new or missing key, the vision tower's
     space-time layers train under gradient checkpointing, and the result reloads and predicts."""
-    from test_pretrained import write_pi0
-
     from contextvla.data import MultiFrameDataset
+    from test_pretrained import write_pi0
 
     write_pi0(tmp_path / "pi0", seed=3)
     cfg = load_config(preset="tiny", overrides=[

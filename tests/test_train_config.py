@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from contextvla.presets import TRAIN_PRESETS
 from contextvla.train.config import (
     ConfigError,
     TrainConfig,
@@ -11,7 +12,6 @@ from contextvla.train.config import (
     parse_override,
 )
 from contextvla.train.data import ShardedBatchSampler
-from contextvla.presets import TRAIN_PRESETS
 from contextvla.train.setup import lr_factor
 
 REPO = Path(__file__).resolve().parents[1]

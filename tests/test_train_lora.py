@@ -10,14 +10,12 @@ import sys
 import pytest
 import torch
 
-from contextvla import ContextVLAConfig, ContextVLAPolicy
-from contextvla import adapters
+from contextvla import ContextVLAConfig, ContextVLAPolicy, adapters
 from contextvla.cli import main
 from contextvla.data.bench import write_synthetic_dataset
 from contextvla.train import ConfigError, Trainer, TrainError, load_config
 from contextvla.train.checkpoint import list_checkpoints
 from contextvla.train.loop import weights_digest
-
 from helpers import fixed_noise, random_batch
 
 pytest.importorskip("peft")
@@ -221,7 +219,6 @@ def test_bf16_training_stores_frozen_weights_in_bf16_and_checkpoints_run_without
 
 def test_streaming_and_server_work_on_a_lora_policy(tiny_config):
     from contextvla.inference import StreamingPolicy
-
     from test_streaming import episode, run_select
 
     policy = make_lora_policy(tiny_config.replace(n_action_steps=3))
@@ -236,7 +233,8 @@ def test_streaming_and_server_work_on_a_lora_policy(tiny_config):
     pytest.importorskip("openpi_client")
     import numpy as np
 
-    from test_serve import STATS, client, episode as serve_episode, local_run, openpi_obs, serving
+    from test_serve import STATS, client, local_run, openpi_obs, serving
+    from test_serve import episode as serve_episode
 
     policy.set_stats(STATS)
     frames = serve_episode(policy.config, 5, seed=2)

@@ -266,8 +266,9 @@ def build_base(meta: dict[str, Any], config: Any, stats: dict | None, directory:
         return policy
     if base["kind"] != "dir":
         raise AdapterError(f"{directory / ADAPTER_CONFIG}: unknown base kind {base['kind']!r} (known: pi0, dir)")
-    from .weights.pi0 import cast_like_file
     from safetensors.torch import load_model
+
+    from .weights.pi0 import cast_like_file
 
     policy = ContextVLAPolicy(config, stats, load_backbone_weights=False)
     cast_like_file(policy, Path(source) / "model.safetensors")

@@ -77,8 +77,8 @@ positions are identical in training, prefill and decoding because they are all c
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import torch
 from torch import nn
@@ -129,11 +129,11 @@ class Tokens:
     def __len__(self) -> int:
         return self.kind.shape[0]
 
-    def __add__(self, other: "Tokens") -> "Tokens":
+    def __add__(self, other: Tokens) -> Tokens:
         return Tokens(torch.cat([self.kind, other.kind]), torch.cat([self.frame, other.frame]),
                       torch.cat([self.valid, other.valid], dim=1))
 
-    def __getitem__(self, s: slice) -> "Tokens":
+    def __getitem__(self, s: slice) -> Tokens:
         return Tokens(self.kind[s], self.frame[s], self.valid[:, s])
 
 

@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def export(checkpoint: str | Path, out: str | Path, *, merge: bool = False, dtype: str | None = None) -> Path:
-    from .adapters import AdapterError, FROZEN_DTYPES, export_merged, is_adapter_dir
+    from .adapters import FROZEN_DTYPES, AdapterError, export_merged, is_adapter_dir
     from .policy import ContextVLAPolicy
 
     src, dst = Path(checkpoint), Path(out)

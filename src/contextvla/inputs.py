@@ -12,7 +12,8 @@ Nothing here normalizes or tokenizes: that is the policy's (``policy.prepare_sta
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 

@@ -32,8 +32,9 @@ Torch-free; imports nothing of ours (``contextvla.config`` reads it).
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 NATIVE, CAUSAL = "native", "causal"  # attention rules (context.attention_mask)
 NONE, TO_N, ALL = "none", "to_n", "all"  # how far the past frames go through the VLM blocks

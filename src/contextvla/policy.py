@@ -14,8 +14,9 @@ from __future__ import annotations
 import copy
 import json
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from safetensors.torch import load_model, save_model
@@ -181,7 +182,7 @@ class ContextVLAPolicy(nn.Module):
                           max_action_dim=cfg.max_action_dim, device=device,
                           normalize=lambda a: self.normalizer.normalize(ACTION_KEY, a))
 
-    def shared_view(self, **overrides: Any) -> "ContextVLAPolicy":
+    def shared_view(self, **overrides: Any) -> ContextVLAPolicy:
         """The same policy (the very same modules and weights) under another config, with its own history
         and action queue. Only for fields that do not change parameter shapes (``mode``, ``num_frames``,
         ``compress_layer``, ``frame_stride``, ``n_action_steps``): e.g. every mode of one benchmark."""
@@ -253,7 +254,7 @@ class ContextVLAPolicy(nn.Module):
         return d
 
     @classmethod
-    def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
+    def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> ContextVLAPolicy:
         """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see
         ``weights/pi0.py``."""
         from .weights.pi0 import load_pi0
@@ -261,7 +262,7 @@ class ContextVLAPolicy(nn.Module):
         return load_pi0(path_or_repo_id, **overrides)
 
     @classmethod
-    def from_paligemma(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
+    def from_paligemma(cls, path_or_repo_id: str | Path, **overrides: Any) -> ContextVLAPolicy:
         """Backbone from a plain Hugging Face PaliGemma checkpoint, freshly initialised action expert."""
         from .weights.pi0 import load_paligemma
 
@@ -269,7 +270,7 @@ class ContextVLAPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
-                        **overrides: Any) -> "ContextVLAPolicy":
+                        **overrides: Any) -> ContextVLAPolicy:
         d = Path(directory)
         from .adapters import is_adapter_dir
 

@@ -16,7 +16,8 @@ Torch-free; imports nothing of ours.
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
 
 class Registry:
@@ -26,7 +27,7 @@ class Registry:
 
     def __init__(self, field: str, entries: Mapping[str, str | type], *,
                  traits: Mapping[str, Iterable[str]] | None = None, known_traits: Iterable[str] = (),
-                 check: Callable[["Registry", str, type], None] | None = None):
+                 check: Callable[[Registry, str, type], None] | None = None):
         self.field = field
         self._targets: dict[str, str | type] = {}
         self._traits: dict[str, frozenset[str]] = {}

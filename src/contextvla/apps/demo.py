@@ -27,9 +27,10 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 TASK = "pnp-twice"
 CAMERAS = ("front", "wrist")
@@ -219,8 +220,8 @@ class PipelinedEvaluation:
 
 def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wall: float,
               args: argparse.Namespace) -> str:
-    from .experiments import plot_training_curves, rate_cell
     from ..train.logging import plot_loss_curve
+    from .experiments import plot_training_curves, rate_cell
 
     rows = []
     for name in RUNS:

@@ -253,8 +253,8 @@ def ensure_task_data(s: Settings, task: str) -> Path:
 
 def ensure_base(s: Settings) -> Path:
     """The mixture dataset with variants, the single-frame base trained on it, and what it does alone."""
-    from .experiments import train_runs
     from ..sim.generate import generate_dataset
+    from .experiments import train_runs
 
     b, root = BASE, base_dir(s)
     data = root / "data"

@@ -52,7 +52,7 @@ class VLMBackbone(nn.Module, metaclass=ABCMeta):
 
     @classmethod
     @abstractmethod
-    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> "VLMBackbone":
+    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> VLMBackbone:
         """The backbone of a policy config (``load_pretrained=False``: skip ``backbone.pretrained``)."""
 
     def _blocks(self) -> None:

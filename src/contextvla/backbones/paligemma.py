@@ -66,7 +66,7 @@ class PaliGemmaBackbone(VLMBackbone):
     supports_memory = True  # SigLIP with MEM's space-time layers (siglip_memory.py)
 
     @classmethod
-    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> "PaliGemmaBackbone":
+    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> PaliGemmaBackbone:
         return cls(cfg.backbone, cfg.image_size[0], load_pretrained=load_pretrained)
 
     def __init__(self, cfg: BackboneConfig, image_size: int, load_pretrained: bool = True):

@@ -116,7 +116,7 @@ class Qwen25VLBackbone(VLMBackbone):
     native_attention = "causal"  # a decoder-only LM: every token sees the tokens before it (images included)
 
     @classmethod
-    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> "Qwen25VLBackbone":
+    def build(cls, cfg: ContextVLAConfig, load_pretrained: bool = True) -> Qwen25VLBackbone:
         return cls(cfg.backbone, cfg.image_size, load_pretrained=load_pretrained)
 
     def __init__(self, cfg: BackboneConfig, image_size: int | tuple[int, int], load_pretrained: bool = True):

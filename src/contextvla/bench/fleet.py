@@ -21,8 +21,9 @@ import asyncio
 import json
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -156,7 +157,8 @@ def run_fleet(*, preset: str = "cpu-small", robots: Sequence[int] = (1, 2, 4, 8,
     for n in robots:
         if ("off", n) in by and ("on", n) in by:
             off, on = by[("off", n)], by[("on", n)]
-            summary[f"at_{n}"] = {"throughput_gain": on["calls_per_s"] / off["calls_per_s"] if off["calls_per_s"] else None,
+            gain = on["calls_per_s"] / off["calls_per_s"] if off["calls_per_s"] else None
+            summary[f"at_{n}"] = {"throughput_gain": gain,
                                   "p50_ms_off": off["p50_ms"], "p50_ms_on": on["p50_ms"],
                                   "p99_ms_off": off["p99_ms"], "p99_ms_on": on["p99_ms"]}
     return {"benchmark": "fleet", "params": {"preset": preset, "robots": list(robots), "hz": hz, "seconds": seconds,

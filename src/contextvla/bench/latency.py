@@ -26,8 +26,9 @@ from __future__ import annotations
 import json
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 
@@ -35,8 +36,17 @@ from .. import context
 from ..config import ContextVLAConfig
 from ..history import FrameHistory
 from ..modes import CURRENT, JOINT, MEMORY, SPLIT
-from .common import (DTYPES, bar_chart, bench_config, build_policy, machine_info, shared_view,  # noqa: F401
-                     summarize, sync, synthetic_fast_tokenizer)
+from .common import (  # noqa: F401
+    DTYPES,
+    bar_chart,
+    bench_config,
+    build_policy,
+    machine_info,
+    shared_view,
+    summarize,
+    sync,
+    synthetic_fast_tokenizer,
+)
 
 ROWS = ("single", "full", "contextvla", "contextvla+cache", "mem", "mem+cache")
 OPTIONAL_ROWS = ("full+cache", "full_causal", "full_causal+cache", "drop")

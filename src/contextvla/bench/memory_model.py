@@ -36,8 +36,9 @@ configurations; ``contextvla bench train`` compares the predicted peak with meas
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -77,7 +78,7 @@ class SavedTensors:
     def bytes(self) -> int:
         return sum(self._seen.values())
 
-    def __enter__(self) -> "SavedTensors":
+    def __enter__(self) -> SavedTensors:
         self._ctx.__enter__()
         return self
 

@@ -6,9 +6,9 @@ follow LeRobot's layout exactly so LeRobot's own reader opens them.
 
 from .compat import check_compatible, compatibility_problems
 from .format import CODEBASE_VERSION, SUPPORTED_VERSIONS, DatasetFormatError, SampleError
+from .indexing import chunk_deltas, clamp_window, frame_deltas
 from .reader import DatasetMeta, LeRobotDataset, resolve_root
 from .stats import RunningStats, compute_stats
-from .indexing import chunk_deltas, clamp_window, frame_deltas
 from .verify import verify_dataset
 from .verify_report import Report
 from .windows import MultiFrameDataset

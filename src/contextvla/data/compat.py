@@ -17,8 +17,9 @@ policy's value for the first disagreement found, and lists all of them:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from . import format as fmt
 from .reader import DatasetMeta

@@ -19,8 +19,9 @@ A value that contradicts one the dataset already declares is an error (``annotat
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from . import format as fmt
 from .compat import CONVENTION_KEYS

@@ -25,7 +25,8 @@ embeddings; a different dataset image size is an error suggesting ``dataset.resi
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from . import format as fmt
 

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import pyarrow as pa
 
@@ -88,7 +89,7 @@ class SampleError(RuntimeError):
         return (_rebuild_sample_error, (str(self), self.index, self.episode, self.frame, self.files))
 
 
-def _rebuild_sample_error(message, index, episode, frame, files) -> "SampleError":
+def _rebuild_sample_error(message, index, episode, frame, files) -> SampleError:
     return SampleError(message, index=index, episode=episode, frame=frame, files=files)
 
 

@@ -4,7 +4,7 @@ Pure numpy, used by the reader (``LeRobotDataset.window``) and the multi-frame w
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -14,8 +14,9 @@ Each camera window is decoded with one seek (:func:`.video.decode_frames`). Keys
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -66,7 +67,7 @@ class MultiFrameDataset(Dataset):
 
     @classmethod
     def for_policy(cls, root_or_repo: str | Path, policy_config: Any, *, check: bool = True,
-                   resize_images: bool = False, **kwargs: Any) -> "MultiFrameDataset":
+                   resize_images: bool = False, **kwargs: Any) -> MultiFrameDataset:
         """A dataset shaped for a policy config (cameras, frames, stride, horizon), checked with
         :func:`.compat.check_compatible` first. ``resize_images=True`` resizes frames to the
         policy's ``image_size`` instead of requiring the dataset to match it."""

@@ -20,8 +20,9 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import threading
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -350,7 +351,7 @@ class LeRobotWriter:
         info[fmt.EXTRA_KEY] = extra
         return info
 
-    def __enter__(self) -> "LeRobotWriter":
+    def __enter__(self) -> LeRobotWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

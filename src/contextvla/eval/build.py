@@ -5,7 +5,8 @@ the comparison, the delayed-execution pieces (``eval/realtime.py``) and ``contex
 from __future__ import annotations
 
 import random
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch

@@ -18,11 +18,12 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
-from .envs import cameras_for_policies
 from .build import build_env
+from .envs import cameras_for_policies
 from .harness import EvalResult, _jsonable, evaluate
 from .stats import mcnemar_exact_p
 

@@ -30,16 +30,22 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from .smoothness import action_bounds, action_scale, episode_smoothness
-from .video import VideoWriter, view_frame
-
+from .build import (
+    EnvLike,
+    PolicyLike,
+    seed_everything,  # noqa: F401  (re-exported)
+)
+from .build import build_env as _build_env
+from .build import build_policy as _build_policy
+from .build import policy_name as _policy_name  # noqa: F401
 from .checks import (  # noqa: F401  (re-exported: the public names of the harness)
     CONVENTION_KEYS,
     STATE_KEY,
@@ -57,14 +63,10 @@ from .checks import (  # noqa: F401  (re-exported: the public names of the harne
     env_max_steps,
     to_policy_observation,
 )
-from .build import EnvLike, PolicyLike
-from .build import build_env as _build_env
-from .build import build_policy as _build_policy
-from .build import policy_name as _policy_name  # noqa: F401
-from .build import seed_everything  # noqa: F401  (re-exported)
 from .envs import cameras_for_policies, make_env  # noqa: F401  (make_env: re-exported)
 from .results import CSV_FIELDS, EpisodeResult, EvalResult, _jsonable, _versions, env_description  # noqa: F401
-
+from .smoothness import action_bounds, action_scale, episode_smoothness
+from .video import VideoWriter, view_frame
 
 
 def _task_name(env: Any, given: str | None) -> str:

@@ -19,8 +19,9 @@ All follow the evaluator's policy contract (docs/CONTRACTS.md): ``reset()`` and
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -224,7 +225,7 @@ class LastFrameNearestNeighbour:
     def from_dataset(cls, root: str | Path, *, camera: str | None = None, feature_size: int = 16,
                      use_state: bool = True, state_weight: float = 1.0, chunk: int = 10,
                      n_action_steps: int | None = 5, episodes: Sequence[int] | None = None,
-                     frame_step: int = 1, progress: bool = False) -> "LastFrameNearestNeighbour":
+                     frame_step: int = 1, progress: bool = False) -> LastFrameNearestNeighbour:
         """Build the index from a LeRobot v3 dataset (read with :mod:`contextvla.data`).
 
         ``camera``: which view to match (default ``front`` if present, else the first);

@@ -8,9 +8,10 @@ import json
 import math
 import os
 import platform
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -207,5 +208,5 @@ class StoredResult:
         return {k: self.data.get(k) for k in self.KEYS}
 
     @classmethod
-    def load(cls, path: str | Path) -> "StoredResult":
+    def load(cls, path: str | Path) -> StoredResult:
         return cls(json.loads(Path(path).read_text()))

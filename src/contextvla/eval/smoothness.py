@@ -16,7 +16,8 @@ unit-free: a jump of 1.0 is one full range.
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -27,8 +27,8 @@ from torch import nn
 from transformers import GemmaConfig as HFGemmaConfig
 from transformers import GemmaModel
 
-from ..config import ContextVLAConfig
 from ..backbones.blocks import as_blocks
+from ..config import ContextVLAConfig
 from ..context import Prefix, run_suffix
 from . import rtc
 from .base import ActionHead

@@ -31,7 +31,8 @@ Each group is one forward.
 from __future__ import annotations
 
 import time
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 
@@ -51,13 +52,14 @@ def cat_past(pasts: Sequence[Any]) -> Any:
     first = pasts[0]
     if len(pasts) == 1:
         return first
-    kv = [(torch.cat([p.kv[i][0] for p in pasts]), torch.cat([p.kv[i][1] for p in pasts])) for i in range(len(first.kv))]
+    kv = [(torch.cat([p.kv[i][0] for p in pasts]), torch.cat([p.kv[i][1] for p in pasts]))
+          for i in range(len(first.kv))]
     valid = torch.cat([p.valid for p in pasts])
     if isinstance(first, context.PastCache):
         ctx = None if first.context is None else torch.cat([p.context for p in pasts])
         ctx_valid = None if first.context_valid is None else torch.cat([p.context_valid for p in pasts])
-        return context.PastCache(kv=kv, valid=valid, frame_ids=first.frame_ids, hidden=torch.cat([p.hidden for p in pasts]),
-                                 context=ctx, context_valid=ctx_valid)
+        return context.PastCache(kv=kv, valid=valid, frame_ids=first.frame_ids,
+                                 hidden=torch.cat([p.hidden for p in pasts]), context=ctx, context_valid=ctx_valid)
     return type(first)(kv=kv, valid=valid)
 
 
@@ -105,7 +107,8 @@ def _stack(frames_per_row: Sequence[Sequence[_Frame]]) -> torch.Tensor:
 
 
 def _pads(pads_per_row: Sequence[Sequence[bool]], sizes: Sequence[int], device: torch.device) -> torch.Tensor:
-    return torch.cat([torch.tensor(p, dtype=torch.bool, device=device).expand(n, -1) for p, n in zip(pads_per_row, sizes)])
+    return torch.cat([torch.tensor(p, dtype=torch.bool, device=device).expand(n, -1)
+                      for p, n in zip(pads_per_row, sizes)])
 
 
 def _past_of(owner: StreamingPolicy, items: Sequence[Sequence[_Frame]], pads: Sequence[Sequence[bool]],
@@ -169,7 +172,8 @@ def _cat_guides(guides: Sequence[RTCGuide | None]) -> RTCGuide | None:
                     max_guidance_weight=guides[0].max_guidance_weight)
 
 
-def _cat_text(ids: Sequence[torch.Tensor], valid: Sequence[torch.Tensor], pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _cat_text(ids: Sequence[torch.Tensor], valid: Sequence[torch.Tensor],
+              pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Prompts of several rows padded to the longest (what ``tokenize_prompts`` of all of them gives)."""
     n = max(x.shape[1] for x in ids)
     ids = [torch.nn.functional.pad(x, (0, n - x.shape[1]), value=pad_id) for x in ids]
@@ -228,7 +232,8 @@ def compute_jobs(jobs: Sequence[ChunkJob]) -> list[torch.Tensor]:
     return out  # type: ignore[return-value]
 
 
-def _compute_group(owner: StreamingPolicy, jobs: Sequence[ChunkJob], guides: Sequence[RTCGuide | None]) -> list[torch.Tensor]:
+def _compute_group(owner: StreamingPolicy, jobs: Sequence[ChunkJob],
+                   guides: Sequence[RTCGuide | None]) -> list[torch.Tensor]:
     policy, cfg, bb, how = owner.policy, owner.config, owner.policy.backbone, owner.plan
     sizes = [j.state.shape[0] for j in jobs]
     ids, valid = _cat_text([j.ids for j in jobs], [j.valid for j in jobs], policy.tokenizer.pad_id)
@@ -271,8 +276,10 @@ def predict_batches(policy: Any, batches: Sequence[Mapping[str, Any]], noises: S
     for idx in group_rows([_row_key(g, None, o["head_inputs"]) for g, o in zip(guides, obs)]):
         group = [obs[i] for i in idx]
         sizes = [o["state"].shape[0] for o in group]
-        ids, valid = _cat_text([o["text_ids"] for o in group], [o["text_valid"] for o in group], policy.tokenizer.pad_id)
-        joined = {"images": torch.cat([o["images"] for o in group]), "frame_pad": torch.cat([o["frame_pad"] for o in group]),
+        ids, valid = _cat_text([o["text_ids"] for o in group], [o["text_valid"] for o in group],
+                               policy.tokenizer.pad_id)
+        joined = {"images": torch.cat([o["images"] for o in group]),
+                  "frame_pad": torch.cat([o["frame_pad"] for o in group]),
                   "text_ids": ids, "text_valid": valid}
         prefix = policy.encode(joined)
         chunk = _decode(policy, prefix, torch.cat([o["state"] for o in group]),

@@ -38,9 +38,10 @@ import math
 import time
 import weakref
 from collections import deque
+from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 
@@ -189,7 +190,7 @@ class RealTimeRunner:
         if self._owns_stream:
             self.stream.close()
 
-    def __enter__(self) -> "RealTimeRunner":
+    def __enter__(self) -> RealTimeRunner:
         return self
 
     def __exit__(self, *exc: Any) -> None:

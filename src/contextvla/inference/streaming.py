@@ -55,9 +55,10 @@ import threading
 import time
 import weakref
 from collections import deque
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import torch
 
@@ -97,7 +98,7 @@ class ChunkJob:
     ``step``: the episode step of its observation (the chunk's index 0); ``window``: the episode
     steps of the frames it reads (oldest first; negative = episode-start padding)."""
 
-    owner: "StreamingPolicy"
+    owner: StreamingPolicy
     step: int
     window: tuple[int, ...]
     frame: _Frame
@@ -265,7 +266,7 @@ class StreamingPolicy:
         self._executor = None
         self.background = False
 
-    def __enter__(self) -> "StreamingPolicy":
+    def __enter__(self) -> StreamingPolicy:
         return self
 
     def __exit__(self, *exc: Any) -> None:

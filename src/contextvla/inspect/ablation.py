@@ -11,8 +11,9 @@ McNemar test (:func:`contextvla.eval.stats.mcnemar_exact_p`) applies.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 ARMS = (("as_is", {}), ("drop", {"mode": "drop"}))
 

@@ -28,9 +28,9 @@ is entirely padding has no ``m`` to attend to; it is left out and counted. ``mod
 from __future__ import annotations
 
 import inspect as _pyinspect
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -204,7 +204,7 @@ class ContextAttention:
             select = has_past[:, None].expand(-1, call.h.shape[1])
             self._add("action", call.layer, probs, call.mask, select, m_col)
 
-    def merge(self, other: "ContextAttention") -> None:
+    def merge(self, other: ContextAttention) -> None:
         for k in KINDS:
             self.mass[k] += other.mass[k]
             self.uniform[k] += other.uniform[k]

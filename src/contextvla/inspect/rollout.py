@@ -22,9 +22,10 @@ rounding differences between thread counts.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -89,8 +90,8 @@ def check_env(env: Any, policy: Any) -> None:
 def inspect_episode(policy: Any, env: Any, expert: Any, task: str, episode: int, seed: int,
                     every: int = 5) -> EpisodeInspection:
     """One expert episode with the policy tracing every ``every``-th window (see the module docstring)."""
-    from contextvla.eval.checks import to_policy_observation
     from contextvla.eval.build import seed_everything
+    from contextvla.eval.checks import to_policy_observation
 
     cfg = policy.config
     res = EpisodeInspection(episode=episode, seed=seed, attention=new_accumulator(policy))

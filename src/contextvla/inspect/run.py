@@ -49,8 +49,9 @@ windows), :mod:`contextvla.inspect.ablation` (the success comparison).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

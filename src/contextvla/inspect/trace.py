@@ -18,8 +18,9 @@ or the backbone's own for FAST; none for the DiT). The policy is only read.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from torch import nn

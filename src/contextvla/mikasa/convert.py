@@ -15,8 +15,8 @@ difference between the rendered and the state-only replays.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Any, Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from typing import Any
 
 PREFIX = "@mikasa "  # marks our lines among whatever the benchmark's libraries print
 

@@ -18,9 +18,10 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from ..side_envs import MIKASA_VAR, mikasa_env
 from . import records
@@ -83,7 +84,7 @@ def run_side(module: str, args: Sequence[str], *, idle_timeout: float, total_tim
     proc = subprocess.Popen([str(py), "-m", _module_name(module), *args], stdout=subprocess.PIPE,
                             stderr=logf, stdin=subprocess.DEVNULL, env=penv, text=True, bufsize=1,
                             start_new_session=True)
-    lines: "queue.Queue[str | None]" = queue.Queue()
+    lines: queue.Queue[str | None] = queue.Queue()
 
     def read() -> None:
         assert proc.stdout is not None

@@ -54,9 +54,8 @@ class BenchmarkEnv:
     def __init__(self, env_id: str, *, image_size: int | None = None, obs_mode: str = "rgb",
                  sim_backend: str = "cpu", render_backend: str = "cpu", include_overlays: bool = False):
         import gymnasium as gym
-        from mani_skill.utils import gym_utils
-
         import mikasa_robo_suite.vla.memory_envs  # noqa: F401  (registers the *-VLA-v0 ids)
+        from mani_skill.utils import gym_utils
         from mikasa_robo_suite.vla.utils.apply_wrappers import apply_mikasa_vla_wrappers
 
         missing_assets(env_id)

@@ -27,9 +27,10 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import torch
 
@@ -85,7 +86,7 @@ class BatchScheduler:
         self.cycles = 0
         self.rows = 0
 
-    def start(self) -> "BatchScheduler":
+    def start(self) -> BatchScheduler:
         if self._thread is None:
             self._thread = threading.Thread(target=self._loop, name="contextvla-batch", daemon=True)
             self._thread.start()

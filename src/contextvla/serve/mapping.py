@@ -59,9 +59,10 @@ inputs, see ``serve/rtc.py``).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -138,11 +139,11 @@ class ObservationMapping:
                 "prompt": ["task", "prompt"]}
 
     @classmethod
-    def default(cls, cameras: Sequence[str], default_prompt: str | None = None) -> "ObservationMapping":
+    def default(cls, cameras: Sequence[str], default_prompt: str | None = None) -> ObservationMapping:
         return cls(cameras=tuple(cameras), default_prompt=default_prompt, **cls.default_entries(cameras))
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], cameras: Sequence[str]) -> "ObservationMapping":
+    def from_dict(cls, d: Mapping[str, Any], cameras: Sequence[str]) -> ObservationMapping:
         known = {"images", "state", "prompt", "default_prompt", "defaults"}
         unknown = set(d) - known
         if unknown:
@@ -174,7 +175,7 @@ class ObservationMapping:
                    default_prompt=default_prompt)
 
     @classmethod
-    def from_json(cls, path: str | Path, cameras: Sequence[str]) -> "ObservationMapping":
+    def from_json(cls, path: str | Path, cameras: Sequence[str]) -> ObservationMapping:
         try:
             d = json.loads(Path(path).read_text())
         except json.JSONDecodeError as e:

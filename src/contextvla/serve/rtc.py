@@ -21,7 +21,8 @@ field is ignored in a message with ``"infer": False``.
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 

@@ -83,9 +83,10 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -469,7 +470,7 @@ class PolicyServer:
 
         asyncio.run(main())
 
-    def start(self, timeout: float = 30.0) -> "PolicyServer":
+    def start(self, timeout: float = 30.0) -> PolicyServer:
         """Serve from a background thread; returns once the socket is bound (``port`` is then known)."""
         if self._thread is not None:
             raise RuntimeError("server already started")
@@ -501,7 +502,7 @@ class PolicyServer:
             self._thread.join(timeout)
             self._thread = None
 
-    def __enter__(self) -> "PolicyServer":
+    def __enter__(self) -> PolicyServer:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:

@@ -8,8 +8,9 @@ sessions' calls as one forward (``inference.batched``) in between.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,7 +27,7 @@ class Call:
     """One inference of a session, taken by ``Session.begin``: a streaming ``ChunkJob`` (``job``), or the
     whole window batch (``batch``: client-side history, no cache) with its noise and RTC inputs."""
 
-    session: "Session"
+    session: Session
     job: Any = None
     batch: Mapping[str, Any] | None = None
     noise: torch.Tensor | None = None

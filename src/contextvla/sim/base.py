@@ -59,7 +59,7 @@ CONVENTIONS = {
     "units": "m",
 }
 
-_LIVE_ENVS: "weakref.WeakSet[SimEnv]" = weakref.WeakSet()
+_LIVE_ENVS: weakref.WeakSet[SimEnv] = weakref.WeakSet()
 _ATEXIT_REGISTERED = False
 
 

@@ -31,8 +31,9 @@ import os
 import time
 import zlib
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

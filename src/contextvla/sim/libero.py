@@ -77,7 +77,7 @@ IMAGE_TRANSFORMS = {"rot180": "upright", "flipud": "upright_unmirrored", "none":
 CONTROL_HZ = 20
 DATASET_FPS_LABEL = 10  # what LeRobot's LIBERO datasets declare for the same 20 Hz frames
 
-_LIVE: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
+_LIVE: weakref.WeakSet[LiberoEnv] = weakref.WeakSet()
 _ATEXIT = False
 
 

@@ -42,8 +42,9 @@ Everything here is numpy / scipy / tokenizers only (no torch).
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import fft as _fft
@@ -196,7 +197,7 @@ class FASTTokenizer:
         *,
         show_progress: bool = False,
         normalization: dict[str, str] | None = None,
-    ) -> "FASTTokenizer":
+    ) -> FASTTokenizer:
         """Fit on normalized action chunks ``(N, H, D)`` (``normalization``: how they were normalized,
         ``{"mode": "quantile" | "mean_std" | "identity", "style": "openpi" | "lerobot"}``, recorded).
 
@@ -435,7 +436,7 @@ class FASTTokenizer:
         return d
 
     @classmethod
-    def load(cls, directory: str | Path) -> "FASTTokenizer":
+    def load(cls, directory: str | Path) -> FASTTokenizer:
         from tokenizers import Tokenizer
 
         d = Path(directory)

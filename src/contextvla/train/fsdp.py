@@ -9,8 +9,9 @@ root (everything else). Parameter names (and so checkpoints) are those of the un
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from torch import nn

@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..data.features import describe as describe_features
 from . import checkpoint as ckpt_io
 from . import faults
-from ..data.features import describe as describe_features
 from .config import ConfigError
 from .data import ShardedBatchSampler, mix_seed
 from .ema import EMA

@@ -59,9 +59,10 @@ import copy
 import json
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from safetensors import safe_open
@@ -71,9 +72,21 @@ from ..config import ContextVLAConfig
 from ..io_keys import ACTION_KEY as ACTION
 from ..io_keys import STATE_KEY as STATE
 from ..schema import merge
-from .pi0_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
-                              map_paligemma_key, map_pi0_key, paligemma_config_overrides, pi0_config_overrides,
-                              reference_pi0_key, stats_dict)
+from .pi0_keys import (
+    FP32_RULES,
+    LEROBOT,
+    PALIGEMMA,
+    detect_layout,
+    find_stats,
+    find_tokenizer,
+    is_known_extra,
+    map_paligemma_key,
+    map_pi0_key,
+    paligemma_config_overrides,
+    pi0_config_overrides,
+    reference_pi0_key,
+    stats_dict,
+)
 
 log = logging.getLogger(__name__)
 _DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
