@@ -5,7 +5,6 @@ import torch
 
 from contextvla import ContextVLAPolicy, context
 from contextvla.backbones import blocks
-
 from helpers import fixed_noise, library_decoder, library_layer, random_batch, with_changed_frame
 
 
@@ -116,7 +115,8 @@ def joint_hidden_at_n(policy, batch):
     keys = []
     for i, layer in enumerate(bb.layers[: cfg.compress_layer]):
         keys.append(blocks.project(layer, h, cos, sin)[1])
-        h = library_layer(layer, bb.vlm.config.text_config, i)(h, attention_mask=additive, position_embeddings=(cos, sin))
+        h = library_layer(layer, bb.vlm.config.text_config, i)(h, attention_mask=additive,
+                                                               position_embeddings=(cos, sin))
     return h, keys, t * ft
 
 

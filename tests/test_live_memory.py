@@ -10,7 +10,6 @@ from contextvla.bench import train_step
 from contextvla.bench.live_memory import LiveTensorPeak, resident_bytes, resident_tensors
 from contextvla.train.config import TrainConfig, resolve_dict
 from contextvla.train.setup import prepare_for_training
-
 from helpers import random_batch
 
 
@@ -47,7 +46,8 @@ def _tiny_policy(checkpointing: bool):
                                        normalization={"observation.state": "identity", "action": "identity"})
     torch.manual_seed(0)
     policy = ContextVLAPolicy(cfg).train()
-    tc = TrainConfig.from_dict(resolve_dict({"freeze": {"vision_tower": True}, "gradient_checkpointing": checkpointing}))
+    tc = TrainConfig.from_dict(resolve_dict({"freeze": {"vision_tower": True},
+                                             "gradient_checkpointing": checkpointing}))
     prepare_for_training(policy, tc, "fp32")
     return cfg, policy
 

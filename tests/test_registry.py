@@ -3,13 +3,13 @@ and checkpoint loading, and the capabilities each part declares instead of being
 
 import pytest
 import torch
-from helpers import fixed_noise, random_batch
 
 from contextvla import ContextVLAConfig, ContextVLAPolicy
 from contextvla.backbones import BACKBONES, VISION_MEMORY, backbone_class
 from contextvla.backbones.base import VLMBackbone
 from contextvla.heads import HEADS, head_class
 from contextvla.heads.base import NO_FLOW, ActionHead
+from helpers import fixed_noise, random_batch
 
 IDENTITY = {"observation.state": "identity", "action": "identity"}
 
@@ -123,7 +123,8 @@ def test_no_capability_probe_on_a_head_or_backbone():
     probes = []
     for path in src.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("hasattr", "getattr")
-                    and node.args and any(w in ast.unparse(node.args[0]) for w in ("head", "backbone", "bb"))):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
+                    and node.func.id in ("hasattr", "getattr") and node.args
+                    and any(w in ast.unparse(node.args[0]) for w in ("head", "backbone", "bb"))):
                 probes.append(f"{path.relative_to(src)}:{node.lineno}: {ast.unparse(node)}")
     assert not probes, probes

@@ -14,7 +14,8 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("contextvla.train.cli", "train a policy on a LeRobot v3 dataset"),
-    "generate": ("contextvla.sim.cli", "generate scripted demonstrations of built-in tasks (or a mixture) as a LeRobot v3 dataset"),
+    "generate": ("contextvla.sim.cli",
+                 "generate scripted demonstrations of built-in tasks (or a mixture) as a LeRobot v3 dataset"),
     "dataset": ("contextvla.data.cli", "inspect a LeRobot v3 dataset; declare its conventions (annotate)"),
     "eval": ("contextvla.eval.cli", "evaluate a checkpoint / expert / random policy on a task"),
     "inspect": ("contextvla.inspect.cli", "what a contextvla checkpoint's context token carries (attention, "
@@ -25,9 +26,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("contextvla.serve.cli", "serve a policy over websockets (openpi protocol)"),
     "export": ("contextvla.export", "write a plain policy directory from a checkpoint (--merge: fold LoRA in)"),
     "fit-fast": ("contextvla.tokenizers.cli", "fit a FAST action tokenizer on a dataset's action chunks"),
-    "reproduce": ("contextvla.reproduce", "train and evaluate the paper-style table on the built-in tasks"),
-    "demo": ("contextvla.demo", "the quickstart: ContextVLA vs single-frame on pnp-twice (or --task)"),
-    "validate": ("contextvla.validate", "the quickstart's recipe on every built-in task and camera setup"),
+    "reproduce": ("contextvla.apps.reproduce", "train and evaluate the paper-style table on the built-in tasks"),
+    "demo": ("contextvla.apps.demo", "the quickstart: ContextVLA vs single-frame on pnp-twice (or --task)"),
+    "validate": ("contextvla.apps.validate", "the quickstart's recipe on every built-in task and camera setup"),
 }
 
 

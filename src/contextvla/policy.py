@@ -14,8 +14,9 @@ from __future__ import annotations
 import copy
 import json
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from safetensors.torch import load_model, save_model
@@ -73,7 +74,8 @@ class ContextVLAPolicy(nn.Module):
         # ``single`` reads only the current frame: it takes a 1-frame batch, or a num_frames batch
         # whose past frames it ignores (so one dataset can feed every mode).
         t_expected = cfg.num_frames
-        first = next((torch.as_tensor(batch[IMAGE_KEY.format(c)]) for c in cfg.cameras if IMAGE_KEY.format(c) in batch), None)
+        first = next((torch.as_tensor(batch[IMAGE_KEY.format(c)]) for c in cfg.cameras
+                      if IMAGE_KEY.format(c) in batch), None)
         if cfg.input_frames == 1 and first is not None and first.ndim == 5 and first.shape[1] == 1:
             t_expected = 1
         tasks = inputs.tasks_of(batch)
@@ -81,8 +83,8 @@ class ContextVLAPolicy(nn.Module):
         images, pads = inputs.window_images(batch, cfg, t_expected, b, self.device)
         state = self.prepare_state(batch, b)
         ids, valid = self.prompt_tokens(tasks, state)
-        return {"images": images, "frame_pad": pads.to(self.device), "state": state, "text_ids": ids, "text_valid": valid,
-                "head_inputs": self.head_inputs(batch)}
+        return {"images": images, "frame_pad": pads.to(self.device), "state": state, "text_ids": ids,
+                "text_valid": valid, "head_inputs": self.head_inputs(batch)}
 
     def fit_image_size(self, key: str, img: torch.Tensor) -> torch.Tensor:
         """Float images (..., 3, H, W) in [0, 1] at the configured size: unchanged if they are, fitted
@@ -111,7 +113,8 @@ class ContextVLAPolicy(nn.Module):
         a = torch.as_tensor(batch[ACTION_KEY])
         expect = (b, cfg.action_horizon, cfg.action_dim)
         if tuple(a.shape) != expect:
-            hint = f" (action_dim {a.shape[-1]} > configured {cfg.action_dim})" if a.ndim == 3 and a.shape[-1] > cfg.action_dim else ""
+            wide = a.ndim == 3 and a.shape[-1] > cfg.action_dim
+            hint = f" (action_dim {a.shape[-1]} > configured {cfg.action_dim})" if wide else ""
             raise ValueError(f"action: expected shape (B, H, D) = {expect}, got {tuple(a.shape)}{hint}")
         a = a.to(self.device, torch.float32)
         if not torch.isfinite(a).all():
@@ -179,7 +182,7 @@ class ContextVLAPolicy(nn.Module):
                           max_action_dim=cfg.max_action_dim, device=device,
                           normalize=lambda a: self.normalizer.normalize(ACTION_KEY, a))
 
-    def shared_view(self, **overrides: Any) -> "ContextVLAPolicy":
+    def shared_view(self, **overrides: Any) -> ContextVLAPolicy:
         """The same policy (the very same modules and weights) under another config, with its own history
         and action queue. Only for fields that do not change parameter shapes (``mode``, ``num_frames``,
         ``compress_layer``, ``frame_stride``, ``n_action_steps``): e.g. every mode of one benchmark."""
@@ -207,7 +210,8 @@ class ContextVLAPolicy(nn.Module):
                 raise ValueError(f"observation is missing {key!r} (policy cameras {list(self.config.cameras)})")
             img = torch.as_tensor(obs[key])
             if img.ndim != 4:
-                raise ValueError(f"{key}: select_action expects one frame per sample (B, C, H, W), got {tuple(img.shape)}")
+                raise ValueError(f"{key}: select_action expects one frame per sample (B, C, H, W), "
+                                 f"got {tuple(img.shape)}")
             frames[key] = img
         self._history.push(frames)
         items, pads = self._history.window()
@@ -250,22 +254,23 @@ class ContextVLAPolicy(nn.Module):
         return d
 
     @classmethod
-    def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
-        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see ``pretrained.py``."""
-        from .pretrained import load_pi0
+    def from_pi0(cls, path_or_repo_id: str | Path, **overrides: Any) -> ContextVLAPolicy:
+        """Build the ``pi0`` preset and load a pi0 checkpoint (LeRobot or openpi PyTorch layout); see
+        ``weights/pi0.py``."""
+        from .weights.pi0 import load_pi0
 
         return load_pi0(path_or_repo_id, **overrides)
 
     @classmethod
-    def from_paligemma(cls, path_or_repo_id: str | Path, **overrides: Any) -> "ContextVLAPolicy":
+    def from_paligemma(cls, path_or_repo_id: str | Path, **overrides: Any) -> ContextVLAPolicy:
         """Backbone from a plain Hugging Face PaliGemma checkpoint, freshly initialised action expert."""
-        from .pretrained import load_paligemma
+        from .weights.pi0 import load_paligemma
 
         return load_paligemma(path_or_repo_id, **overrides)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu",
-                        **overrides: Any) -> "ContextVLAPolicy":
+                        **overrides: Any) -> ContextVLAPolicy:
         d = Path(directory)
         from .adapters import is_adapter_dir
 
@@ -284,7 +289,7 @@ class ContextVLAPolicy(nn.Module):
             config = config.replace(**overrides)
         stats = json.loads((d / STATS_NAME).read_text()) if (d / STATS_NAME).is_file() else None
         policy = cls(config, stats, load_backbone_weights=False)
-        from .pretrained import cast_like_file, uniform_stack_dtypes
+        from .weights.pi0 import cast_like_file, uniform_stack_dtypes
 
         cast_like_file(policy, d / WEIGHTS_NAME)  # a bf16 checkpoint stays bf16
         load_model(policy, str(d / WEIGHTS_NAME), strict=True, device=str(map_location))

@@ -21,9 +21,10 @@ holds on top of weights, gradients and optimizer state (no allocator overhead, n
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
@@ -181,7 +182,8 @@ def run_flops(preset: str = "pi0", *, frames: int = 8, views: int = 2, batch: in
             continue
         log(f"  train step {name}")
         result["train"][name] = train_row(_policy(cfg, dtype), train_batch)
-    result["config"] = {"num_layers": base.num_layers, "compress_layer": n, "tokens_per_frame": context.frame_tokens(base),
+    result["config"] = {"num_layers": base.num_layers, "compress_layer": n,
+                        "tokens_per_frame": context.frame_tokens(base),
                         "vision_layers": base.backbone.vision.num_hidden_layers,
                         "mem_temporal_every": base.mem_temporal_every,
                         "num_inference_steps": base.num_inference_steps, "max_text_len": base.max_text_len}

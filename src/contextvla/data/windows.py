@@ -14,8 +14,9 @@ Each camera window is decoded with one seek (:func:`.video.decode_frames`). Keys
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -46,7 +47,8 @@ class MultiFrameDataset(Dataset):
                  action_key: str = fmt.ACTION_KEY, episodes: Sequence[int] | None = None,
                  image_size: tuple[int, int] | None = None, tolerance_s: float = 1e-4,
                  revision: str | None = None, meta: DatasetMeta | None = None, cache_frames: bool = False):
-        self.num_frames, self.frame_stride, self.action_horizon = int(num_frames), int(frame_stride), int(action_horizon)
+        self.num_frames, self.frame_stride = int(num_frames), int(frame_stride)
+        self.action_horizon = int(action_horizon)
         self._frame_deltas = frame_deltas(self.num_frames, self.frame_stride)
         self._chunk_deltas = chunk_deltas(self.action_horizon)
         meta = meta if meta is not None else DatasetMeta(root_or_repo, revision)
@@ -65,7 +67,7 @@ class MultiFrameDataset(Dataset):
 
     @classmethod
     def for_policy(cls, root_or_repo: str | Path, policy_config: Any, *, check: bool = True,
-                   resize_images: bool = False, **kwargs: Any) -> "MultiFrameDataset":
+                   resize_images: bool = False, **kwargs: Any) -> MultiFrameDataset:
         """A dataset shaped for a policy config (cameras, frames, stride, horizon), checked with
         :func:`.compat.check_compatible` first. ``resize_images=True`` resizes frames to the
         policy's ``image_size`` instead of requiring the dataset to match it."""

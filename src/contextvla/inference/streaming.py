@@ -27,11 +27,11 @@ Timeline (frame_stride s, a call every N = n_action_steps control steps, a frame
   tower up to its first space-time layer (``context.memory_features``), the prepared past is the
   past frames' keys/values at the space-time layers (``context.memory_past``), and the call runs
   the current frame through the rest of the tower attending to them (``context.memory_current``),
-  then the VLM on [current frame, text] as ``single`` does. ``full`` on PaliGemma attends bidirectionally over every frame, the
-  current one and the text, so its past cannot be computed before the current frame: the wrapper
-  says so (a warning at construction, ``caches_past`` False, ``timings["past_cached"]`` False)
-  and runs every call's window jointly (``context.encode_joint``), keeping only each frame's
-  image tokens (the vision tower sees each frame once either way).
+  then the VLM on [current frame, text] as ``single`` does. ``full`` on PaliGemma attends
+  bidirectionally over every frame, the current one and the text, so its past cannot be computed
+  before the current frame: the wrapper says so (a warning at construction, ``caches_past`` False,
+  ``timings["past_cached"]`` False) and runs every call's window jointly (``context.encode_joint``),
+  keeping only each frame's image tokens (the vision tower sees each frame once either way).
 
 Asynchronous calls (``begin_chunk``, used by ``inference.realtime.RealTimeRunner``): the call is
 split in two. ``begin_chunk(obs)`` runs on the caller's (control) thread: it pushes the frame and
@@ -55,9 +55,10 @@ import threading
 import time
 import weakref
 from collections import deque
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import torch
 
@@ -97,7 +98,7 @@ class ChunkJob:
     ``step``: the episode step of its observation (the chunk's index 0); ``window``: the episode
     steps of the frames it reads (oldest first; negative = episode-start padding)."""
 
-    owner: "StreamingPolicy"
+    owner: StreamingPolicy
     step: int
     window: tuple[int, ...]
     frame: _Frame
@@ -265,7 +266,7 @@ class StreamingPolicy:
         self._executor = None
         self.background = False
 
-    def __enter__(self) -> "StreamingPolicy":
+    def __enter__(self) -> StreamingPolicy:
         return self
 
     def __exit__(self, *exc: Any) -> None:

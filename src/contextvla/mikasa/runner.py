@@ -18,9 +18,10 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from ..side_envs import MIKASA_VAR, mikasa_env
 from . import records
@@ -83,7 +84,7 @@ def run_side(module: str, args: Sequence[str], *, idle_timeout: float, total_tim
     proc = subprocess.Popen([str(py), "-m", _module_name(module), *args], stdout=subprocess.PIPE,
                             stderr=logf, stdin=subprocess.DEVNULL, env=penv, text=True, bufsize=1,
                             start_new_session=True)
-    lines: "queue.Queue[str | None]" = queue.Queue()
+    lines: queue.Queue[str | None] = queue.Queue()
 
     def read() -> None:
         assert proc.stdout is not None
@@ -168,12 +169,13 @@ def supervise(items: Sequence[Any], argv: Callable[[Sequence[Any]], list[str]], 
         stop: list[str] = []
 
         def seen(rec: dict[str, Any]) -> None:
+            # called by run_side within this iteration: the lists are this iteration's
             if rec["kind"] != "step" and item_of(rec) is not None:
-                finished.append(rec)
-            if abort is not None and rec["kind"] != "step" and not stop:
+                finished.append(rec)  # noqa: B023
+            if abort is not None and rec["kind"] != "step" and not stop:  # noqa: B023
                 why = abort(rec)
                 if why:
-                    stop.append(why)
+                    stop.append(why)  # noqa: B023
             if on_record is not None:
                 on_record(rec)
 

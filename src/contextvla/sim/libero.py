@@ -77,7 +77,7 @@ IMAGE_TRANSFORMS = {"rot180": "upright", "flipud": "upright_unmirrored", "none":
 CONTROL_HZ = 20
 DATASET_FPS_LABEL = 10  # what LeRobot's LIBERO datasets declare for the same 20 Hz frames
 
-_LIVE: "weakref.WeakSet[LiberoEnv]" = weakref.WeakSet()
+_LIVE: weakref.WeakSet[LiberoEnv] = weakref.WeakSet()
 _ATEXIT = False
 
 
@@ -101,7 +101,8 @@ def parse_name(name: str) -> tuple[str, int]:
     try:
         return suite, int(task) if task else 0
     except ValueError:
-        raise ValueError(f"LIBERO task name {name!r}: expected '<suite>[:<task index>]', e.g. 'libero_spatial:3'") from None
+        raise ValueError(f"LIBERO task name {name!r}: expected '<suite>[:<task index>]', "
+                         "e.g. 'libero_spatial:3'") from None
 
 
 def _quiet():

@@ -10,7 +10,7 @@
 
 ``path_or_repo_id`` is a local directory or a Hugging Face Hub repo id (fetched with
 ``huggingface_hub.snapshot_download``; only weights, JSON, ``assets/`` and tokenizer files).
-Key names and the mapping are documented in ``pretrained_keys.py``.
+Key names and the mapping are documented in ``pi0_keys.py``.
 
 Strict by default: parameters the checkpoint lacks, checkpoint keys that map to nothing and shape
 mismatches are all named in one ``CheckpointMismatch`` (a ``ValueError``). With ``strict=False``
@@ -55,23 +55,38 @@ Picked up from the checkpoint directory when present (explicit overrides always 
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from safetensors import safe_open
 from torch import nn
 
-from .config import ContextVLAConfig
-from .io_keys import ACTION_KEY as ACTION
-from .io_keys import STATE_KEY as STATE
-from .pretrained_keys import (FP32_RULES, LEROBOT, PALIGEMMA, detect_layout, find_stats, find_tokenizer, is_known_extra,
-                              map_paligemma_key, map_pi0_key, paligemma_config_overrides, pi0_config_overrides,
-                              reference_pi0_key, stats_dict)
+from ..config import ContextVLAConfig
+from ..io_keys import ACTION_KEY as ACTION
+from ..io_keys import STATE_KEY as STATE
+from ..schema import merge
+from .pi0_keys import (
+    FP32_RULES,
+    LEROBOT,
+    PALIGEMMA,
+    detect_layout,
+    find_stats,
+    find_tokenizer,
+    is_known_extra,
+    map_paligemma_key,
+    map_pi0_key,
+    paligemma_config_overrides,
+    pi0_config_overrides,
+    reference_pi0_key,
+    stats_dict,
+)
 
 log = logging.getLogger(__name__)
 _DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
@@ -147,7 +162,7 @@ def load_paligemma(path_or_repo_id: str | Path, *, strict: bool = True, dtype: s
     overrides = _merge_dicts(_picked(report, paligemma_config_overrides(d)), config_overrides)
     cfg, _ = _build_config(d, ckpt, preset, overrides, False, report, pi0=False)
     policy = _skeleton(cfg, None)
-    from .heads import build_head
+    from ..heads import build_head
 
     # fresh values, exactly as ContextVLAPolicy initialises them, into the head the skeleton attached
     policy.head.load_state_dict(build_head(cfg).state_dict(), strict=True, assign=True)
@@ -307,10 +322,8 @@ def _fit_stats(stats: dict, dims: dict[str, int], report: LoadReport) -> dict:
 
 
 def _merge_dicts(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge_dicts(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "normalization" else v
-    return out
+    """``over`` merged into a copy of ``base`` by the one merge rule (``schema.merge``)."""
+    return merge(copy.deepcopy(base), over)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -334,7 +347,7 @@ def _params_on_meta() -> Iterator[None]:
 
 
 def _skeleton(cfg: ContextVLAConfig, stats: dict | None):
-    from .policy import ContextVLAPolicy
+    from ..policy import ContextVLAPolicy
 
     with _params_on_meta():
         return ContextVLAPolicy(cfg, stats, load_backbone_weights=False)

@@ -27,9 +27,10 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 TASK = "pnp-twice"
 CAMERAS = ("front", "wrist")
@@ -107,7 +108,7 @@ def cameras_of(args: argparse.Namespace) -> list[str]:
 
 
 def generate(path: Path, args: argparse.Namespace) -> Path:
-    from .sim.generate import generate_dataset
+    from ..sim.generate import generate_dataset
 
     if (path / "meta" / "info.json").is_file():
         print(f"[1/4] dataset: reusing {path}")
@@ -148,8 +149,8 @@ def eval_policy(out: Path, name: str, episodes: int, seed: int, workers: int, pr
                 threads: int | None = None, task: str = TASK) -> None:
     """Both checks for one trained policy, on seeds ``seed .. seed + episodes - 1``; a check whose
     ``results.json`` already holds these seeds (and is newer than the checkpoint) is skipped."""
-    from .eval import evaluate
-    from .eval.policies import HandoverFactory
+    from ..eval import evaluate
+    from ..eval.policies import HandoverFactory
     from .experiments import evaluated
 
     if threads is not None:
@@ -192,8 +193,8 @@ class PipelinedEvaluation:
             self.background[run.name] = proc
 
     def finish(self) -> dict[str, dict]:
-        from .eval import write_comparison
-        from .eval.results import StoredResult
+        from ..eval import write_comparison
+        from ..eval.results import StoredResult
         from .experiments import read_json
 
         for name in RUNS:
@@ -219,8 +220,8 @@ class PipelinedEvaluation:
 
 def summarize(out: Path, results: dict[str, dict], timings: dict[str, float], wall: float,
               args: argparse.Namespace) -> str:
+    from ..train.logging import plot_loss_curve
     from .experiments import plot_training_curves, rate_cell
-    from .train.logging import plot_loss_curve
 
     rows = []
     for name in RUNS:
@@ -278,7 +279,7 @@ def quick(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from . import ContextVLAConfig, ContextVLAPolicy
+    from .. import ContextVLAConfig, ContextVLAPolicy
 
     torch.manual_seed(args.seed)
     cfg = ContextVLAConfig.from_preset("tiny", normalization={"observation.state": "identity", "action": "identity"})
@@ -304,5 +305,6 @@ def quick(args: argparse.Namespace) -> int:
         opt.step()
         losses.append(m["loss"])
     print(f"loss: first 5 steps {sum(losses[:5]) / 5:.3f} -> last 5 steps {sum(losses[-5:]) / 5:.3f}")
-    print("action chunk (sample 0, first 3 steps):\n", policy.eval().predict_action_chunk(batch)[0, :3].numpy().round(3))
+    chunk = policy.eval().predict_action_chunk(batch)
+    print("action chunk (sample 0, first 3 steps):\n", chunk[0, :3].numpy().round(3))
     return 0
