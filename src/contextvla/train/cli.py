@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = Trainer(cfg, resume=args.resume).train(until_step=args.until_step)
+        leave_process_group()
     except (NonFiniteLossError, DataLoadError, CheckpointWriteError) as e:
         print(f"contextvla train: error: {e}", file=sys.stderr)
         return 3 if isinstance(e, NonFiniteLossError) else 4 if isinstance(e, DataLoadError) else 5
@@ -86,3 +87,14 @@ def run(args: argparse.Namespace) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(result.to_dict(), indent=2))
     return 0
+
+
+def leave_process_group() -> None:
+    """Leave torch.distributed once every rank is done: a process exiting with gloo's threads still alive
+    aborts after a successful run ("terminate called without an active exception", exit -6), 1 run in 3 here."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
