@@ -4,16 +4,15 @@ Each test drives a fleet of sessions (each robot its own history / cache / noise
 resets / cadence) twice: through ``BatchScheduler.run`` (one forward per cycle) and one message at a time
 (``Session.step``, the server's default path), and compares every chunk.
 
-What is bitwise and what is not (fp32, CPU, MKL; docs/serving.md "Batching"):
-
-- FAST: bitwise, every mode, prompts of unequal length included;
-- flow / DiT: a few ulps (max |diff| 2.4e-7 measured) from two sources that are not leakage: MKL computes
-  a GEMM of 1-3 rows with another kernel than one of >= 4 rows (the heads' per-sample vector projections:
-  the state projection, the timestep embedding), and unequal prompts are padded to the longest. With the
-  2-D projections computed row by row (``rowwise_linear``) and prompts of one length, bitwise;
-- no leakage, bitwise with the real kernels: a robot's chunk does not change by one bit when the other
-  robots of its batch send other frames, states, histories or noise;
-- bf16 (CPU): FAST bitwise, flow / DiT within 1e-2 (measured 5.3e-3 / 1.6e-3).
+What is bitwise (fp32, CPU, MKL; docs/serving.md "Batching"): every chunk, every mode and head,
+prompts of unequal length, RTC, resets, client-side history and no cache. Two things make it so
+(without either, 10-14 of the flow test's 22 chunks differ by up to 2.4e-7 on this CPU): the heads'
+projections of one vector per sample (the state projection, the timestep embedding, adaLN) run row
+by row at inference (``heads.base.per_sample``: MKL computes a GEMM of 1-3 rows with another kernel
+than one of >= 4 rows), and rows are batched only with rows of the same prompt length (padding a
+prompt changes its softmax's rounding). No leakage, with companions of other frames, states,
+histories and noise: a robot's chunk does not change by one bit. bf16 (CPU): FAST and DiT bitwise,
+flow within 1e-2 (measured 5.3e-3).
 """
 
 from __future__ import annotations
@@ -52,20 +51,6 @@ def fast_dir(tmp_path_factory):
     return nr.fit_fast_tokenizer(tmp_path_factory.mktemp("fast"))
 
 
-@pytest.fixture
-def rowwise_linear(monkeypatch):
-    """2-D ``nn.Linear`` inputs (one vector per sample) computed one row at a time, in both paths: the kernel
-    of a 1-row GEMM whatever the batch (MKL takes another one for >= 4 rows)."""
-    forward = torch.nn.Linear.forward
-
-    def rowwise(self, x):
-        if x.ndim == 2 and x.shape[0] > 1:
-            return torch.cat([forward(self, x[i:i + 1]) for i in range(x.shape[0])])
-        return forward(self, x)
-
-    monkeypatch.setattr(torch.nn.Linear, "forward", rowwise)
-
-
 def make_policy(mode, head, fast_dir, preset="tiny"):
     cfg = nr.make_config(preset, mode, head, fast_dir)
     torch.manual_seed(0)
@@ -81,17 +66,18 @@ def observation(cfg, g, prompt, history):
     return obs
 
 
-def fleet(policy, *, robots=4, steps=6, prompts=PROMPTS, history="server", use_cache=True, seed=3):
+def fleet(policy, *, robots=6, steps=6, prompts=PROMPTS[:2], history="server", use_cache=True, seed=3):
     """Both paths over one scripted fleet; returns [(robot, step, batched chunk, one-by-one chunk)].
 
-    Robot r asks for a chunk every (r % 3 + 1) frames (pushing the others with infer=False), robot 2 sends
-    RTC inputs (heads that support them), robot 3 resets at step 4."""
+    Robot r asks for a chunk every (r % 3 + 1) frames (pushing the others with infer=False) with prompt
+    r % len(prompts) (two lengths by default: forwards of up to 3 rows each), robot 2 sends RTC inputs
+    (heads that support them), robot 3 resets at step 4."""
     cfg = policy.config
     g = torch.Generator().manual_seed(seed)
     batched = [Session(policy, history=history, seed=r, use_cache=use_cache, defer=True) for r in range(robots)]
     alone = [Session(policy, history=history, seed=r, use_cache=use_cache) for r in range(robots)]
     scheduler = BatchScheduler(window_ms=0)
-    out = []
+    out, widest = [], 0
     for t in range(steps):
         reqs, want = [], []
         for r in range(robots):
@@ -108,12 +94,15 @@ def fleet(policy, *, robots=4, steps=6, prompts=PROMPTS, history="server", use_c
             want.append(alone[r].step(obs, infer=infer, rtc=rtc))
         with torch.no_grad():
             scheduler.run(reqs)
+        widest = max([widest] + [s.timings.get("forward_rows", 0) for s, w in zip(batched, want) if w is not None])
         for r, (req, w) in enumerate(zip(reqs, want)):
             got = req.future.result().actions
             assert (got is None) == (w is None)
             if w is not None:
                 out.append((r, t, got, w))
     assert scheduler.cycles == steps and scheduler.rows == len(out)
+    if history == "server" and use_cache and robots > 1:  # the rows really shared forwards, not one each
+        assert widest >= 2, widest
     return out
 
 
@@ -133,41 +122,34 @@ def test_fast_batched_chunks_are_bitwise_the_one_by_one_chunks(mode, fast_dir):
 
 @pytest.mark.parametrize("head", ["flow", "dit"])
 @pytest.mark.parametrize("mode", MODE_NAMES)
-def test_flow_and_dit_batched_chunks_are_bitwise_with_one_gemm_kernel_and_one_prompt_length(mode, head, fast_dir,
-                                                                                         rowwise_linear):
-    assert_bitwise(fleet(make_policy(mode, head, fast_dir), prompts=(PROMPTS[0],)))
-
-
-@pytest.mark.parametrize("head", ["flow", "dit"])
-@pytest.mark.parametrize("mode", ["contextvla", "full", "mem"])
-def test_flow_and_dit_batched_chunks_with_the_real_kernels_and_mixed_prompts(mode, head, fast_dir):
-    rows = fleet(make_policy(mode, head, fast_dir))
-    assert max_diff(rows) <= 1e-6  # measured: 2.4e-7 (a few ulps of O(1) actions), see the module doc
+def test_flow_and_dit_batched_chunks_are_bitwise_the_one_by_one_chunks(mode, head, fast_dir):
+    """Prompts of unequal length, RTC, resets, robots at different cadences: as served, bit for bit."""
+    assert_bitwise(fleet(make_policy(mode, head, fast_dir)))
 
 
 @pytest.mark.parametrize("head", ["flow", "dit", "fast"])
-def test_bf16_batched_chunks_within_the_documented_tolerance(head, fast_dir):
-    """bf16 weights and activations (CPU): FAST bitwise; flow / DiT within 1e-2 of O(1) actions (measured on
-    this CPU: 5.3e-3 flow, 1.6e-3 DiT over contextvla / mem / full; bf16's spacing at 2.0 is 1.6e-2)."""
+def test_bf16_batched_chunks_bitwise_or_within_the_documented_tolerance(head, fast_dir):
+    """bf16 weights and activations (CPU): FAST and DiT bitwise; flow within 1e-2 of O(1) actions (measured
+    5.3e-3 over contextvla / mem / full: CPU bf16 GEMMs of the expert's token sequences round by batch
+    size; bf16's spacing at 2.0 is 1.6e-2)."""
     policy = make_policy("contextvla", head, fast_dir)
     policy.backbone.to(torch.bfloat16)
     policy.head.to(torch.bfloat16)
     rows = fleet(policy, steps=4)
-    if head == "fast":
-        assert_bitwise(rows)
-    else:
+    if head == "flow":
         assert max_diff(rows) <= 1e-2
+    else:
+        assert_bitwise(rows)
 
 
 @pytest.mark.parametrize("history,use_cache", [("client", True), ("server", False)])
-def test_whole_window_batches_client_history_and_no_cache(history, use_cache, fast_dir, rowwise_linear):
-    assert_bitwise(fleet(make_policy("contextvla", "flow", fast_dir), history=history, use_cache=use_cache,
-                         prompts=(PROMPTS[0],), steps=4))
+def test_whole_window_batches_client_history_and_no_cache(history, use_cache, fast_dir):
+    assert_bitwise(fleet(make_policy("contextvla", "flow", fast_dir), history=history, use_cache=use_cache, steps=4))
 
 
-def test_qwen_backbone(fast_dir, rowwise_linear):  # full is cacheable there (natively causal)
+def test_qwen_backbone(fast_dir):  # full is cacheable there (natively causal)
     for mode in ("full", "contextvla"):
-        assert_bitwise(fleet(make_policy(mode, "flow", fast_dir, preset="qwen_tiny"), prompts=(PROMPTS[0],), steps=4))
+        assert_bitwise(fleet(make_policy(mode, "flow", fast_dir, preset="qwen_tiny"), steps=4))
 
 
 def test_no_leakage_a_robot_is_bitwise_independent_of_the_others_in_its_batch(fast_dir):
@@ -224,7 +206,7 @@ def test_a_failing_call_gets_its_error_and_the_rest_of_its_batch_is_answered(fas
         reqs[1].future.result()
     assert sessions[1].frames_seen == 0  # its episode was reset, as in the one-by-one path
     for r in (0, 2):
-        np.testing.assert_allclose(reqs[r].future.result().actions, alone[r].step(obs[r]), rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(reqs[r].future.result().actions, alone[r].step(obs[r]))
 
 
 def test_server_batches_a_fleet_fairly_over_websockets(fast_dir):
@@ -291,7 +273,7 @@ def test_server_batches_a_fleet_fairly_over_websockets(fast_dir):
         for t in range(steps):
             batch = convert_observation(dict(frames[r][t]), mapping, image_size=cfg.image_size, state_dim=cfg.state_dim,
                                         frames=None)
-            np.testing.assert_allclose(got[r][t]["actions"], alone.step(batch), rtol=0, atol=1e-6)
+            np.testing.assert_array_equal(got[r][t]["actions"], alone.step(batch))
             assert got[r][t]["frames_seen"] == t + 1
 
 

@@ -89,7 +89,8 @@ async def _robot(i: int, url: str, md: dict[str, Any], p: dict[str, Any], start:
             reply = await call(k)
             lat = (time.perf_counter() - ts) * 1e3
             if infer:
-                out.append((i, ts - t0[0], lat, (reply.get("server_timing") or {}).get("batch_rows", 1) or 1))
+                st = reply.get("server_timing") or {}
+                out.append((i, ts - t0[0], lat, st.get("forward_rows") or st.get("batch_rows") or 1))
             k += 1
             tick = max(tick + 1, math.ceil((time.perf_counter() - t0[0]) * hz))  # skip the ticks that passed
 

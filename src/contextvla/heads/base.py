@@ -37,6 +37,18 @@ if TYPE_CHECKING:
 NO_FLOW = "the head has no flow to guide"  # the default reason a head offers no real-time chunking
 
 
+def per_sample(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)`` for one vector per sample, ``x`` (B, D). In eval mode every row is computed as a batch
+    of one, so a sample's answer does not depend on how many samples share its call: a GEMM takes its
+    kernel by shape (MKL: another one for 1-3 rows than for >= 4; cuBLAS likewise), so a (B, D) product
+    rounds row i differently at B = 1 and B = 8. The server's batching relies on it: a robot's batched
+    chunk is bitwise its one-by-one chunk (``tests/test_serve_batching.py``). Projections of token
+    sequences (B, L, D) already take one kernel for every B. Training computes the batch at once."""
+    if layer.training or x.ndim != 2 or x.shape[0] == 1:
+        return layer(x)
+    return torch.cat([layer(row) for row in x.split(1)])
+
+
 class ActionHead(nn.Module, metaclass=ABCMeta):
     """Base class of the action decoders (``heads/flow.py``, ``fast.py``, ``dit.py``)."""
 

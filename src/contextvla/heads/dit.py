@@ -46,7 +46,7 @@ from torch import nn
 from ..config import ContextVLAConfig
 from ..context import Prefix
 from . import rtc
-from .base import ActionHead
+from .base import ActionHead, per_sample
 
 log = logging.getLogger(__name__)
 TIME_FEATURES = 256
@@ -155,7 +155,7 @@ class DiTBlock(nn.Module):
         self.ff = feed_forward(dim)
 
     def forward(self, x: torch.Tensor, temb: torch.Tensor, vl: torch.Tensor, vl_valid: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.ada(F.silu(temb)).chunk(2, dim=-1)
+        scale, shift = per_sample(self.ada, F.silu(temb)).chunk(2, dim=-1)
         y = self.norm1(x) * (1 + scale[:, None]) + shift[:, None]
         x = x + (self.attn(y, vl, vl_valid) if self.cross else self.attn(y))
         return x + self.ff(self.norm2(x))
@@ -235,7 +235,7 @@ class DiTHead(ActionHead):
         vl_x, vl_valid = vl if vl is not None else self.vl_features(prefix)
         dtype = self.future_tokens.dtype
         bucket = (t * self.cfg.dit.timestep_buckets).long()
-        temb = self.time_mlp(timestep_features(bucket, TIME_FEATURES).to(dtype))
+        temb = per_sample(self.time_mlp, timestep_features(bucket, TIME_FEATURES).to(dtype))
         seq = torch.cat([
             self.state_encoder(state.to(dtype)[:, None], cat),
             self.future_tokens[None].expand(b, -1, -1),
@@ -246,7 +246,7 @@ class DiTHead(ActionHead):
                 seq = torch.utils.checkpoint.checkpoint(block, seq, temb, vl_x, vl_valid, use_reentrant=False)
             else:
                 seq = block(seq, temb, vl_x, vl_valid)
-        shift, scale = self.out_ada(F.silu(temb)).chunk(2, dim=-1)
+        shift, scale = per_sample(self.out_ada, F.silu(temb)).chunk(2, dim=-1)
         seq = self.out_proj(self.out_norm(seq) * (1 + scale[:, None]) + shift[:, None])
         return self.action_decoder(seq[:, -self.cfg.action_horizon:], cat).float()
 

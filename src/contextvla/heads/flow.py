@@ -31,7 +31,7 @@ from ..backbones.blocks import as_blocks
 from ..config import ContextVLAConfig
 from ..context import Prefix, run_suffix
 from . import rtc
-from .base import ActionHead
+from .base import ActionHead, per_sample
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -75,7 +75,7 @@ class FlowHead(ActionHead):
         pi0), cast to the expert's dtype."""
         w = self.cfg.expert.hidden_size
         dtype = self.state_proj.weight.dtype
-        state_tok = self.state_proj(state.to(dtype))[:, None]
+        state_tok = per_sample(self.state_proj, state.to(dtype))[:, None]
         act = self.action_in_proj(x_t.to(dtype))
         temb = sinusoidal_embedding(t, w).to(dtype)[:, None].expand(-1, act.shape[1], -1)
         act = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([act, temb], dim=-1))))

@@ -14,18 +14,18 @@ history, or no cache): one ``encode`` and one ``decode`` over the concatenated b
 What makes rows differ from one-by-one calls, and what does not:
 
 - rows never mix: every op is row-wise (a row's keys are its own, masks are (B, q, k)), so a
-  row does not depend on the other rows' frames, pasts, noise or prompts, bit for bit, at a
-  fixed batch composition of shapes (tests: ``tests/test_serve_batching.py``);
-- prompts of unequal length are padded to the longest (as a batched ``tokenize_prompts`` does);
-- fp32 on CPU (MKL): a GEMM with 1-3 rows takes another kernel than one with >= 4 rows, so a
-  projection of one vector per sample (the flow head's state projection; FAST's token-by-token
-  decoding) rounds differently at batch 1 than in a batch: batched actions equal the one-by-one
-  actions to within a few ulps, not bitwise (measured in docs/serving.md). The backbone's prefix
-  (where rows could leak) has >= 4 rows per sample and is bitwise equal.
+  row does not depend on the other rows' frames, pasts, noise or prompts, bit for bit
+  (tests: ``tests/test_serve_batching.py``);
+- a GEMM takes its kernel by shape (MKL: another one for 1-3 rows than for >= 4), so the heads'
+  projections of one vector per sample run row by row in eval mode (``heads.base.per_sample``);
+  token sequences take one kernel whatever the batch;
+- prompts of unequal length would be padded to the longest, and a padded row's reductions
+  (softmax over more keys) round differently: rows are grouped by prompt length instead.
 
-Rows are grouped by what must be the same across one call: a real-time chunking guide or none
-(and its ``max_guidance_weight``), a hold action or none, the head's extra inputs (their keys).
-Each group is one forward.
+With both, batched chunks are bitwise the one-by-one chunks in fp32 (docs/serving.md "Batching").
+Rows are grouped by what must be the same across one call: the prompt's token count, a real-time
+chunking guide or none (and its ``max_guidance_weight``), a hold action or none, the head's extra
+inputs (their keys). Each group is one forward.
 """
 
 from __future__ import annotations
@@ -159,9 +159,9 @@ def group_rows(keys: Sequence[Any]) -> list[list[int]]:
     return list(groups.values())
 
 
-def _row_key(guide: RTCGuide | None, hold: Any, head_inputs: Mapping[str, Any]) -> tuple:
+def _row_key(tokens: int, guide: RTCGuide | None, hold: Any, head_inputs: Mapping[str, Any]) -> tuple:
     extra = tuple(sorted((k, None if torch.is_tensor(v) else repr(v)) for k, v in head_inputs.items()))
-    return (None if guide is None else guide.max_guidance_weight, hold is None, extra)
+    return (tokens, None if guide is None else guide.max_guidance_weight, hold is None, extra)
 
 
 def _cat_guides(guides: Sequence[RTCGuide | None]) -> RTCGuide | None:
@@ -174,7 +174,7 @@ def _cat_guides(guides: Sequence[RTCGuide | None]) -> RTCGuide | None:
 
 def _cat_text(ids: Sequence[torch.Tensor], valid: Sequence[torch.Tensor],
               pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Prompts of several rows padded to the longest (what ``tokenize_prompts`` of all of them gives)."""
+    """Prompts of several rows padded to the longest (one length per group: no padding added)."""
     n = max(x.shape[1] for x in ids)
     ids = [torch.nn.functional.pad(x, (0, n - x.shape[1]), value=pad_id) for x in ids]
     valid = [torch.nn.functional.pad(v, (0, n - v.shape[1]), value=False) for v in valid]
@@ -217,18 +217,20 @@ def compute_jobs(jobs: Sequence[ChunkJob]) -> list[torch.Tensor]:
     policy = owner.policy
     guides = [_guide(policy, j.rtc, j.state.device) for j in jobs]
     out: list[torch.Tensor | None] = [None] * len(jobs)
-    for idx in group_rows([_row_key(g, j.hold_action, j.head_inputs) for g, j in zip(guides, jobs)]):
+    forward_rows = [0] * len(jobs)
+    for idx in group_rows([_row_key(j.ids.shape[1], g, j.hold_action, j.head_inputs) for g, j in zip(guides, jobs)]):
         group = [jobs[i] for i in idx]
         chunks = _compute_group(owner, group, [guides[i] for i in idx])
         for i, c in zip(idx, chunks):
-            out[i] = c
+            out[i], forward_rows[i] = c, len(idx)
     ms = (time.perf_counter() - t0) * 1e3
-    for j in jobs:
+    for j, rows in zip(jobs, forward_rows):
         with j.owner._lock:
             prep, j.owner._prep_ms = j.owner._prep_ms, 0.0
         j.owner.timings = {"critical_ms": (time.perf_counter() - j.t0) * 1e3, "waited_ms": 0.0, "prepare_ms": prep,
                            "cache_hit": j.prepared is not None if owner.plan.uses_past and owner.caches_past else None,
-                           "past_cached": owner.caches_past, "step": j.step, "batch_ms": ms, "batch_rows": len(jobs)}
+                           "past_cached": owner.caches_past, "step": j.step, "batch_ms": ms, "batch_rows": len(jobs),
+                           "forward_rows": rows}
     return out  # type: ignore[return-value]
 
 
@@ -273,7 +275,7 @@ def predict_batches(policy: Any, batches: Sequence[Mapping[str, Any]], noises: S
     obs = [policy.prepare_observation(b) for b in batches]
     guides = [_guide(policy, r, o["state"].device) for r, o in zip(rtcs, obs)]
     out: list[torch.Tensor | None] = [None] * len(batches)
-    for idx in group_rows([_row_key(g, None, o["head_inputs"]) for g, o in zip(guides, obs)]):
+    for idx in group_rows([_row_key(o["text_ids"].shape[1], g, None, o["head_inputs"]) for g, o in zip(guides, obs)]):
         group = [obs[i] for i in idx]
         sizes = [o["state"].shape[0] for o in group]
         ids, valid = _cat_text([o["text_ids"] for o in group], [o["text_valid"] for o in group],

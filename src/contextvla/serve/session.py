@@ -179,7 +179,8 @@ class Session:
             self.timings = {k: float(t[k]) for k in ("critical_ms", "waited_ms", "prepare_ms", "batch_ms") if k in t}
             if t.get("cache_hit") is not None:
                 self.timings["cache_hit"] = bool(t["cache_hit"])
-            if "batch_rows" in t:
-                self.timings["batch_rows"] = int(t["batch_rows"])
+            for k in ("batch_rows", "forward_rows"):
+                if k in t:
+                    self.timings[k] = int(t[k])
         self.chunks += 1
         return chunk[0].detach().to("cpu", torch.float32).numpy()
