@@ -240,3 +240,21 @@ def test_reads_image_features_stored_in_parquet(written, tmp_path):
     got = (item["observation.images.front"].numpy().transpose(0, 2, 3, 1) * 255).round().astype(np.uint8)
     np.testing.assert_array_equal(got, eps[1]["observation.images.front"][[0, 2, 4]])  # PNG is lossless
     assert item["observation.images.wrist"].shape == (3, 3, H, W)
+
+
+def test_full_resolution_colour_is_a_writer_option_recorded_in_info(tmp_path):
+    """``video_pix_fmt="yuv444p"`` keeps one colour sample per pixel (what 4:2:0 smears at small image sizes,
+    ``contextvla bench codec``): the mp4 holds it, info.json says it, and the frames are closer to the input."""
+    eps = make_episodes()[:1]
+    err = {}
+    for pix_fmt in ("yuv420p", "yuv444p"):
+        root = tmp_path / pix_fmt
+        with LeRobotWriter(root, fps=FPS, features=FEATURES, video_pix_fmt=pix_fmt) as w:
+            w.add_episode(eps[0], task=TASKS[0])
+        info = json.loads((root / "meta/info.json").read_text())
+        assert info["features"]["observation.images.front"]["info"]["video.pix_fmt"] == pix_fmt
+        assert probe(root / "videos/observation.images.front/chunk-000/file-000.mp4")["pix_fmt"] == pix_fmt
+        ds = LeRobotDataset(root, delta_timestamps={"observation.images.front": [0.0]})
+        frame = (ds[5]["observation.images.front"][0].permute(1, 2, 0).numpy() * 255.0)
+        err[pix_fmt] = float(np.abs(frame - eps[0]["observation.images.front"][5]).mean())
+    assert err["yuv444p"] < err["yuv420p"]

@@ -1,4 +1,5 @@
-"""``contextvla bench latency | train | flops | memory | data | soak | fleet``: JSON benchmarks (a PNG next to most).
+"""``contextvla bench latency | train | flops | memory | data | soak | fleet | codec``: JSON benchmarks (a PNG next
+to most).
 
 Examples::
 
@@ -11,6 +12,7 @@ Examples::
     contextvla bench memory --preset pi0 --measured outputs/finetune-memory/*.json --out outputs/bench/memory.json
     contextvla bench soak --minutes 10 --out outputs/bench/soak.json      # the server under load and faults
     contextvla bench fleet --preset cpu-small --robots 1,2,4,8,16 --out outputs/bench/fleet.json   # batching off / on
+    contextvla bench codec --tasks pnp-twice,clench --out outputs/bench/codec.json   # what the video codec loses
 """
 
 from __future__ import annotations
@@ -173,6 +175,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     fe.add_argument("--device", default="cpu")
     fe.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"))
     fe.add_argument("--out", default="outputs/bench/fleet.json", help="JSON output (PNG next to it)")
+    co = sub.add_parser("codec", help="raw expert frames of built-in tasks through each video codec setting (ours, "
+                                      "LeRobot's AV1, 4:4:4): PSNR, errors, chroma error, bytes (JSON + PNG)",
+                        description="contextvla/bench/codec.py")
+    co.add_argument("--tasks", default="pnp-twice,clench,cue-place", help="built-in tasks (comma-separated)")
+    co.add_argument("--image-size", type=int, default=64)
+    co.add_argument("--episodes", type=int, default=1, help="expert episodes per task (default 1)")
+    co.add_argument("--seed", type=int, default=123)
+    co.add_argument("--out", default="outputs/bench/codec.json", help="JSON output (PNG next to it)")
     parser.set_defaults(_bench_parser=parser)
 
 
@@ -217,6 +227,8 @@ def run(args: argparse.Namespace) -> int:
             return _soak(args)
         if cmd == "fleet":
             return _fleet(args)
+        if cmd == "codec":
+            return _codec(args)
         return _data(args)
     except (ValueError, RuntimeError) as e:
         print(f"contextvla bench {cmd}: {e}", file=sys.stderr)
@@ -329,5 +341,15 @@ def _fleet(args: argparse.Namespace) -> int:
                              dtype=args.dtype, infer_every=args.infer_every, settings=_csv(args.settings))
     print(fleet.format_summary(result))
     out, png = fleet.write_outputs(result, args.out)
+    print(f"wrote {out}" + (f" and {png}" if png else ""))
+    return 0
+
+
+def _codec(args: argparse.Namespace) -> int:
+    from . import codec
+
+    result = codec.run_codec(_csv(args.tasks), image_size=args.image_size, episodes=args.episodes, seed=args.seed)
+    print(codec.format_table(result))
+    out, png = codec.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))
     return 0

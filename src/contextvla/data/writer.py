@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 
 from . import format as fmt
 from .stats import RunningStats, array_stats, histogram_stats, image_histogram, sample_frame_indices, to_jsonable
-from .video import DEFAULT_CODEC, DEFAULT_CRF, DEFAULT_GOP, DEFAULT_PRESET, VideoFileWriter, probe
+from .video import DEFAULT_CODEC, DEFAULT_CRF, DEFAULT_GOP, DEFAULT_PIX_FMT, DEFAULT_PRESET, VideoFileWriter, probe
 
 MB = 1024 * 1024
 
@@ -52,6 +52,7 @@ class LeRobotWriter:
         crf: int = DEFAULT_CRF,
         gop: int = DEFAULT_GOP,
         preset: str = DEFAULT_PRESET,
+        video_pix_fmt: str = DEFAULT_PIX_FMT,
         extra_metadata: Mapping[str, Any] | None = None,
     ):
         self.root = Path(root)
@@ -75,7 +76,7 @@ class LeRobotWriter:
         self.data_limit = data_files_size_in_mb * MB
         self.video_limit = video_files_size_in_mb * MB
         self.data_files_size_in_mb, self.video_files_size_in_mb = data_files_size_in_mb, video_files_size_in_mb
-        self._video_opts = dict(codec=video_codec, crf=crf, gop=gop, preset=preset)
+        self._video_opts = dict(codec=video_codec, crf=crf, gop=gop, preset=preset, pix_fmt=video_pix_fmt)
         self._codec_name = "h264" if video_codec in ("libx264", "h264") else video_codec
 
         self._lock = threading.Lock()
@@ -336,7 +337,8 @@ class LeRobotWriter:
                 features[key]["info"] = fmt.video_feature_info(p["height"], p["width"], p["fps"], p["codec"],
                                                                p["pix_fmt"])
             else:
-                features[key]["info"] = fmt.video_feature_info(h, w, self.fps, self._codec_name)
+                features[key]["info"] = fmt.video_feature_info(h, w, self.fps, self._codec_name,
+                                                               self._video_opts["pix_fmt"])
         info = fmt.new_info(self.fps, features, self.robot_type, self.chunks_size, self.data_files_size_in_mb,
                             self.video_files_size_in_mb)
         info["total_episodes"] = len(self._episodes)
