@@ -55,3 +55,21 @@ def test_bench_codec_on_a_built_in_task_writes_json_and_png(tmp_path):
     assert all(r["frames"] > 10 for r in rows)
     assert png is None or png.stat().st_size > 0
     assert "| pick-place |" in codec.format_table(result)
+
+
+def test_writer_encodes_av1_with_lerobots_settings_and_h264_with_ours(tmp_path):
+    """An AV1 dataset written here matches LeRobot's writer (crf 30, SVT preset 12), not the encoder's defaults:
+    the same frames decode to the same bytes as ``bench codec``'s LeRobot setting."""
+    from contextvla.data.video import VideoFileWriter, decode_frames
+
+    raw = smooth_frames(t=6, size=32)
+    for codec_name, setting in (("libsvtav1", "av1-crf30-420 (LeRobot's writer)"),
+                                ("libx264", "h264-crf20-420 (our writer)")):
+        path = tmp_path / f"{codec_name}.mp4"
+        w = VideoFileWriter(path, 20, 32, 32, codec=codec_name)
+        w.append(raw)
+        w.close()
+        ts = [k / 20 for k in range(len(raw))]
+        written = decode_frames(path, ts, 20, cache=False)
+        expected, _ = codec.roundtrip(raw, *codec.SETTINGS[setting])
+        assert np.array_equal(np.asarray(written), expected), codec_name

@@ -3,8 +3,8 @@
 LeRobot's writer encodes AV1 by default (``libsvtav1``, yuv420p, a keyframe every 2 frames); other
 tools and older datasets also use h264. Decoding takes whatever codec the mp4 holds (PyAV's FFmpeg
 decoders: AV1 through libdav1d, h264, ...), so LeRobot's files are read as they are. Our writer
-encodes h264 by default (``libx264``, yuv420p, the same 2-frame GOP);
-``LeRobotWriter(video_codec="libsvtav1")`` writes AV1 as LeRobot does.
+encodes h264 by default (``libx264``, crf 20, yuv420p, the same 2-frame GOP);
+``LeRobotWriter(video_codec="libsvtav1")`` writes AV1 as LeRobot does (crf 30, SVT preset 12).
 
 Encoding: :class:`VideoFileWriter` appends whole episodes to one open mp4 per camera; frame ``i``
 of the file gets pts ``i`` in a ``1/fps`` time base, so an episode that starts at file frame ``s``
@@ -31,8 +31,10 @@ import numpy as np
 DEFAULT_CODEC = "libx264"
 DEFAULT_PIX_FMT = "yuv420p"
 DEFAULT_GOP = 2  # keyframe every 2 frames, as LeRobot: a random window costs < 1 extra decoded frame
-DEFAULT_CRF = 20
-DEFAULT_PRESET = "veryfast"
+# quality / speed per encoder when the caller gives none: ours for h264; LeRobot's own for AV1
+# (lerobot.configs.video.VideoEncoderConfig: crf 30, SVT-AV1 preset 12), so AV1 files match its writer's
+CODEC_DEFAULTS: dict[str, dict[str, str]] = {"libx264": {"crf": "20", "preset": "veryfast"},
+                                             "libsvtav1": {"crf": "30", "preset": "12"}}
 
 COUNTERS = {"opens": 0, "seeks": 0, "decoded_frames": 0, "windows": 0}
 
@@ -46,8 +48,8 @@ class VideoFileWriter:
     """One mp4 file being written: frames are appended episode by episode."""
 
     def __init__(self, path: str | Path, fps: int, height: int, width: int, *, codec: str = DEFAULT_CODEC,
-                 pix_fmt: str = DEFAULT_PIX_FMT, gop: int = DEFAULT_GOP, crf: int = DEFAULT_CRF,
-                 preset: str = DEFAULT_PRESET, threads: int | None = None):
+                 pix_fmt: str = DEFAULT_PIX_FMT, gop: int = DEFAULT_GOP, crf: int | None = None,
+                 preset: str | int | None = None, threads: int | None = None):
         if height % 2 or width % 2:
             raise ValueError(f"{pix_fmt} video needs even image sizes; got {height}x{width} for {path}")
         self.path = Path(path)
@@ -56,8 +58,8 @@ class VideoFileWriter:
         self.height, self.width = int(height), int(width)
         self.num_frames = 0
         options = {"g": str(gop), "bf": "0"}
-        if codec in ("libx264", "h264"):
-            options.update(crf=str(crf), preset=preset)
+        options.update(CODEC_DEFAULTS.get("libx264" if codec == "h264" else codec, {}))
+        options.update({k: str(v) for k, v in (("crf", crf), ("preset", preset)) if v is not None})
         if threads is not None:
             options["threads"] = str(threads)
         self._container = av.open(str(self.path), mode="w")

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 
 from . import format as fmt
 from .stats import RunningStats, array_stats, histogram_stats, image_histogram, sample_frame_indices, to_jsonable
-from .video import DEFAULT_CODEC, DEFAULT_CRF, DEFAULT_GOP, DEFAULT_PIX_FMT, DEFAULT_PRESET, VideoFileWriter, probe
+from .video import DEFAULT_CODEC, DEFAULT_GOP, DEFAULT_PIX_FMT, VideoFileWriter, probe
 
 MB = 1024 * 1024
 
@@ -49,9 +49,9 @@ class LeRobotWriter:
         data_files_size_in_mb: int = fmt.DEFAULT_DATA_FILE_SIZE_IN_MB,
         video_files_size_in_mb: int = fmt.DEFAULT_VIDEO_FILE_SIZE_IN_MB,
         video_codec: str = DEFAULT_CODEC,
-        crf: int = DEFAULT_CRF,
+        crf: int | None = None,
         gop: int = DEFAULT_GOP,
-        preset: str = DEFAULT_PRESET,
+        preset: str | int | None = None,
         video_pix_fmt: str = DEFAULT_PIX_FMT,
         extra_metadata: Mapping[str, Any] | None = None,
     ):
