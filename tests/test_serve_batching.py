@@ -286,3 +286,42 @@ def test_fleet_benchmark_runs_and_writes_json_and_png(tmp_path):
     assert "at_2" in res["summary"] and "largest_n_meeting_rate_on" in res["summary"]
     out, png = fleet.write_outputs(res, tmp_path / "fleet.json")
     assert out.exists() and (png is None or png.exists())
+
+
+def test_a_cycle_in_flight_when_the_process_exits_finishes_instead_of_aborting(tmp_path):
+    """``stop()`` gives up waiting after its timeout (a pi0-size forward on a CPU takes minutes); the process's exit
+    then waits for the cycle instead of killing the scheduler thread inside a torch op, which aborted
+    ``contextvla bench fleet`` at pi0 dims with 'terminate called without an active exception' (exit 134)."""
+    import subprocess
+    import textwrap
+
+    script = tmp_path / "exit_mid_cycle.py"
+    script.write_text(textwrap.dedent('''
+        import threading, time, torch
+        from contextvla.serve.batching import BatchScheduler, Request
+
+        started = threading.Event()
+
+        class SlowSession:  # a cycle that spends ~2 s in torch ops
+            stream = None
+            def check_frame_index(self, frame_index):
+                return None
+            def begin(self, batch, infer=True, rtc=None):
+                started.set()
+                x = torch.randn(256, 256)
+                t = time.time()
+                while time.time() - t < 2.0:
+                    x = torch.tanh(x @ x)
+                print("cycle finished", flush=True)
+                return None
+
+        s = BatchScheduler(window_ms=0).start()
+        s.submit(Request(SlowSession(), {"x": 1}))
+        started.wait(10)
+        s.stop(timeout=0.05)  # gives up at once: the cycle is still running
+        print("stopped", flush=True)
+    '''))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                          env={**__import__("os").environ, "PYTHONPATH": str(ROOT / "src")})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["stopped", "cycle", "finished"]

@@ -23,6 +23,7 @@ a batched session's state happens on the scheduler thread (resets included), in 
 
 from __future__ import annotations
 
+import atexit
 import logging
 import queue
 import threading
@@ -70,6 +71,18 @@ class InternalError(RuntimeError):
         self.error = error
 
 
+class _FinishAtExit:
+    """At interpreter exit: let a scheduler thread that is still running finish its cycle and stop."""
+
+    def __init__(self, thread: threading.Thread, q: queue.SimpleQueue):
+        self.thread, self.queue = thread, q
+
+    def __call__(self) -> None:
+        if self.thread.is_alive():
+            self.queue.put(_STOP)
+            self.thread.join()
+
+
 class BatchScheduler:
     """One thread that computes the waiting calls of several sessions as one forward (see the module doc)."""
 
@@ -90,12 +103,19 @@ class BatchScheduler:
         if self._thread is None:
             self._thread = threading.Thread(target=self._loop, name="contextvla-batch", daemon=True)
             self._thread.start()
+            self._at_exit = _FinishAtExit(self._thread, self._queue)
+            atexit.register(self._at_exit)
         return self
 
     def stop(self, timeout: float = 30.0) -> None:
+        """Stop after the cycle in flight; waits ``timeout`` seconds for it. A cycle still running then
+        (a long forward) finishes in the background, and the interpreter's exit waits for it: a daemon
+        thread killed inside a torch op aborts the process ('terminate called without an active exception')."""
         if self._thread is not None:
             self._queue.put(_STOP)
             self._thread.join(timeout)
+            if not self._thread.is_alive():
+                atexit.unregister(self._at_exit)
             self._thread = None
 
     def submit(self, request: Request) -> Future:
