@@ -288,6 +288,24 @@ def test_fleet_benchmark_runs_and_writes_json_and_png(tmp_path):
     assert out.exists() and (png is None or png.exists())
 
 
+def test_fleet_rows_count_the_time_until_the_last_reply(monkeypatch):
+    """A call started before the end of a row is waited for, so the row lasts until its last reply: calls/s
+    over the nominal seconds overstated slow settings (pi0 dims on a CPU: one 100-s call in a 20-s row)."""
+    from types import SimpleNamespace
+
+    from contextvla.bench import fleet
+
+    rows = [(0, 0.0, 500.0, 1), (0, 0.6, 500.0, 1), (1, 0.9, 2100.0, 1)]  # (robot, start s, latency ms, rows)
+
+    async def fake_fleet(url, md, n, p):
+        return rows
+
+    monkeypatch.setattr(fleet, "_fleet", fake_fleet)
+    res = fleet._measure(SimpleNamespace(url="ws://x", metadata={}), 2, {"seconds": 1.0, "hz": 10.0, "infer_every": 1})
+    assert res["elapsed_s"] == pytest.approx(3.0) and res["calls_per_s"] == pytest.approx(1.0)
+    assert res["robot_hz_min"] == pytest.approx(1 / 3) and not res["meets_rate"]
+
+
 def test_a_cycle_in_flight_when_the_process_exits_finishes_instead_of_aborting(tmp_path):
     """``stop()`` gives up waiting after its timeout (a pi0-size forward on a CPU takes minutes); the process's exit
     then waits for the cycle instead of killing the scheduler thread inside a torch op, which aborted

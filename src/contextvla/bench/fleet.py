@@ -9,7 +9,9 @@ asyncio loop, msgpack-numpy frames as openpi's client packs them). Each robot co
 robot's control loop would) and waits for its reply. Every message is a call (a chunk per control
 step, the worst case; ``infer_every`` > 1 pushes the frames in between with ``"infer": False``).
 
-Reported per (batching, N): calls per second (all robots), each robot's achieved rate, p50 / p99
+A call sent before the end of the row is waited for, so a row lasts until its last reply
+(``elapsed_s``), and rates are per elapsed second. Reported per (batching, N): calls per second
+(all robots), each robot's achieved rate, p50 / p99
 latency per call (client-side: send to reply), the mean rows per batched forward; a setting
 *meets* the rate when every robot achieves >= 95 % of ``hz`` and the p99 latency is below one
 control period. Summary: the largest N that meets it, per setting, and the gain at 8 robots.
@@ -113,9 +115,11 @@ async def _fleet(url: str, md: dict[str, Any], n: int, p: dict[str, Any]) -> lis
 def _measure(server, n: int, p: dict[str, Any]) -> dict[str, Any]:
     rows = asyncio.run(_fleet(server.url, server.metadata, n, p))
     lat = [r[2] for r in rows]
-    per_robot = [sum(1 for r in rows if r[0] == i) / p["seconds"] for i in range(n)]
+    # a call started before the end of the row is waited for: the row lasts until its last reply
+    elapsed = max([p["seconds"]] + [r[1] + r[2] / 1e3 for r in rows])
+    per_robot = [sum(1 for r in rows if r[0] == i) / elapsed for i in range(n)]
     calls_hz = p["hz"] / p["infer_every"]
-    res = {"robots": n, "calls": len(rows), "calls_per_s": len(rows) / p["seconds"],
+    res = {"robots": n, "calls": len(rows), "elapsed_s": elapsed, "calls_per_s": len(rows) / elapsed,
            "robot_hz_mean": float(np.mean(per_robot)), "robot_hz_min": float(min(per_robot)),
            "p50_ms": _q(lat, 0.5), "p99_ms": _q(lat, 0.99), "mean_ms": float(np.mean(lat)) if lat else None,
            "mean_batch_rows": float(np.mean([r[3] for r in rows])) if rows else None}
