@@ -149,8 +149,8 @@ def run_fleet(*, preset: str = "cpu-small", robots: Sequence[int] = (1, 2, 4, 8,
             for n in robots:
                 r = {"batching": setting, **_measure(server, n, p)}
                 results.append(r)
-                log(f"batching {setting:3s} N={n:2d}: {r['calls_per_s']:7.1f} calls/s, robot {r['robot_hz_min']:.1f}-"
-                    f"{r['robot_hz_mean']:.1f} Hz, p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, "
+                log(f"batching {setting:3s} N={n:2d}: {r['calls_per_s']:7.2f} calls/s, robot {r['robot_hz_min']:.2f}-"
+                    f"{r['robot_hz_mean']:.2f} Hz, p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, "
                     f"rows/forward {r['mean_batch_rows']:.2f}{'  meets' if r['meets_rate'] else ''}")
         finally:
             server.stop()
