@@ -288,6 +288,16 @@ def test_fleet_benchmark_runs_and_writes_json_and_png(tmp_path):
     assert out.exists() and (png is None or png.exists())
 
 
+def test_fleet_min_calls_keeps_every_robot_calling_past_the_row():
+    from contextvla.bench import fleet
+
+    res = fleet.run_fleet(preset="tiny", robots=[2], seconds=0.01, warmup_calls=1, hz=5.0, min_calls=3,
+                          settings=["off"], log=lambda s: None)
+    (row,) = res["results"]
+    assert row["calls"] >= 6 and row["elapsed_s"] > 0.4  # 3 calls per robot at 5 Hz: ticks at 0, 0.2, 0.4 s
+    assert res["params"]["min_calls"] == 3
+
+
 def test_fleet_rows_count_the_time_until_the_last_reply(monkeypatch):
     """A call started before the end of a row is waited for, so the row lasts until its last reply: calls/s
     over the nominal seconds overstated slow settings (pi0 dims on a CPU: one 100-s call in a 20-s row)."""
@@ -301,7 +311,8 @@ def test_fleet_rows_count_the_time_until_the_last_reply(monkeypatch):
         return rows
 
     monkeypatch.setattr(fleet, "_fleet", fake_fleet)
-    res = fleet._measure(SimpleNamespace(url="ws://x", metadata={}), 2, {"seconds": 1.0, "hz": 10.0, "infer_every": 1})
+    p = {"seconds": 1.0, "hz": 10.0, "infer_every": 1, "min_calls": 0}
+    res = fleet._measure(SimpleNamespace(url="ws://x", metadata={}), 2, p)
     assert res["elapsed_s"] == pytest.approx(3.0) and res["calls_per_s"] == pytest.approx(1.0)
     assert res["robot_hz_min"] == pytest.approx(1 / 3) and not res["meets_rate"]
 

@@ -167,6 +167,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     fe.add_argument("--infer-every", type=int, default=1, help="a call every N-th frame (default 1: every frame)")
     fe.add_argument("--seconds", type=float, default=15.0, help="measured seconds per fleet size (default 15)")
     fe.add_argument("--warmup-calls", type=int, default=3, help="unmeasured calls per robot first (default 3)")
+    fe.add_argument("--min-calls", type=int, default=0,
+                    help="each robot calls past --seconds until it has made this many measured calls (slow settings)")
     fe.add_argument("--window-ms", type=float, default=5.0, help="the batching window (default 5 ms)")
     fe.add_argument("--max-batch", type=int, default=16, help="most calls per batched forward (default 16)")
     fe.add_argument("--settings", default="off,on", help="batching settings to run (default off,on)")
@@ -338,7 +340,8 @@ def _fleet(args: argparse.Namespace) -> int:
                              seconds=args.seconds, warmup_calls=args.warmup_calls, window_ms=args.window_ms,
                              max_batch=args.max_batch, mode=args.mode, head=args.head, layers=args.layers,
                              frames=args.frames, workers=args.workers, threads=args.threads, device=args.device,
-                             dtype=args.dtype, infer_every=args.infer_every, settings=_csv(args.settings))
+                             dtype=args.dtype, infer_every=args.infer_every, min_calls=args.min_calls,
+                             settings=_csv(args.settings))
     print(fleet.format_summary(result))
     out, png = fleet.write_outputs(result, args.out)
     print(f"wrote {out}" + (f" and {png}" if png else ""))

@@ -10,8 +10,9 @@ robot's control loop would) and waits for its reply. Every message is a call (a 
 step, the worst case; ``infer_every`` > 1 pushes the frames in between with ``"infer": False``).
 
 A call sent before the end of the row is waited for, so a row lasts until its last reply
-(``elapsed_s``), and rates are per elapsed second. Reported per (batching, N): calls per second
-(all robots), each robot's achieved rate, p50 / p99
+(``elapsed_s``), and rates are per elapsed second. ``min_calls``: every robot keeps calling past
+``seconds`` until it has made that many measured calls (for settings where one call outlasts the row).
+Reported per (batching, N): calls per second (all robots), each robot's achieved rate, p50 / p99
 latency per call (client-side: send to reply), the mean rows per batched forward; a setting
 *meets* the rate when every robot achieves >= 95 % of ``hz`` and the p99 latency is below one
 control period. Summary: the largest N that meets it, per setting, and the gain at 8 robots.
@@ -78,10 +79,10 @@ async def _robot(i: int, url: str, md: dict[str, Any], p: dict[str, Any], start:
             k += 1
         p["ready"][0] += 1
         await start.wait()
-        tick, hz, until = 0, p["hz"], t0[0] + p["seconds"]
+        tick, hz, until, measured = 0, p["hz"], t0[0] + p["seconds"], 0
         while True:
             due = t0[0] + tick / hz
-            if due >= until:
+            if due >= until and measured >= p["min_calls"]:
                 break
             now = time.perf_counter()
             if due > now:
@@ -93,6 +94,7 @@ async def _robot(i: int, url: str, md: dict[str, Any], p: dict[str, Any], start:
             if infer:
                 st = reply.get("server_timing") or {}
                 out.append((i, ts - t0[0], lat, st.get("forward_rows") or st.get("batch_rows") or 1))
+                measured += 1
             k += 1
             tick = max(tick + 1, math.ceil((time.perf_counter() - t0[0]) * hz))  # skip the ticks that passed
 
@@ -131,13 +133,14 @@ def run_fleet(*, preset: str = "cpu-small", robots: Sequence[int] = (1, 2, 4, 8,
               seconds: float = 15.0, warmup_calls: int = 3, window_ms: float = 5.0, max_batch: int = 16,
               mode: str = "contextvla", head: str = "flow", layers: int | None = None, frames: int | None = None,
               workers: int = 4, threads: int = 1, device: str = "cpu", dtype: str = "float32", infer_every: int = 1,
-              settings: Sequence[str] = ("off", "on"), log=print) -> dict[str, Any]:
+              min_calls: int = 0, settings: Sequence[str] = ("off", "on"), log=print) -> dict[str, Any]:
     from ..serve.server import PolicyServer
 
     torch.set_num_threads(threads)
     cfg = fleet_config(preset, mode=mode, head=head, layers=layers, frames=frames)
     policy = build_policy(cfg, device=device, dtype=dtype)
-    p = {"hz": hz, "seconds": seconds, "warmup_calls": warmup_calls, "infer_every": infer_every}
+    p = {"hz": hz, "seconds": seconds, "warmup_calls": warmup_calls, "infer_every": infer_every,
+         "min_calls": int(min_calls)}
     results: list[dict[str, Any]] = []
     t_start = time.time()
     for setting in settings:
@@ -170,7 +173,7 @@ def run_fleet(*, preset: str = "cpu-small", robots: Sequence[int] = (1, 2, 4, 8,
             "warmup_calls": warmup_calls, "window_ms": window_ms, "max_batch": max_batch, "mode": mode, "head": head,
             "layers": layers, "frames": cfg.num_frames, "views": len(cfg.cameras), "image_size": list(cfg.image_size),
             "workers": workers, "threads": threads, "device": device, "dtype": dtype, "infer_every": infer_every,
-            "parameters": sum(x.numel() for x in policy.parameters())},
+            "min_calls": int(min_calls), "parameters": sum(x.numel() for x in policy.parameters())},
             "results": results, "summary": summary, "wall_s": time.time() - t_start, "machine": machine_info(device)}
 
 
