@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import tempfile
 
+import av
 import numpy as np
 import pytest
 
@@ -23,8 +25,7 @@ def test_roundtrip_keeps_every_frame_and_lossy_settings_rank_below_lossless():
     raw = smooth_frames()
     got = {}
     for name in ("h264-crf20-420 (our writer)", "h264-crf0-444 (lossless but RGB<->YUV)"):
-        c, opts, pf = codec.SETTINGS[name]
-        decoded, size = codec.roundtrip(raw, c, opts, pf)
+        decoded, size = codec.roundtrip(raw, **codec.SETTINGS[name])
         assert decoded.shape == raw.shape and decoded.dtype == np.uint8 and size > 0
         got[name] = codec.fidelity(raw, decoded)
     lossless, ours = got["h264-crf0-444 (lossless but RGB<->YUV)"], got["h264-crf20-420 (our writer)"]
@@ -42,7 +43,7 @@ def test_unknown_setting_and_missing_encoder_are_named():
     with pytest.raises(ValueError, match="unknown codec setting"):
         codec.run_codec(["pick-place"], settings=["png"])
     with pytest.raises(RuntimeError, match="no 'no-such-codec' encoder"):
-        codec.roundtrip(smooth_frames(t=2), "no-such-codec", {}, "yuv420p")
+        codec.roundtrip(smooth_frames(t=2), codec="no-such-codec")
 
 
 def test_bench_codec_on_a_built_in_task_writes_json_and_png(tmp_path):
@@ -57,19 +58,22 @@ def test_bench_codec_on_a_built_in_task_writes_json_and_png(tmp_path):
     assert "| pick-place |" in codec.format_table(result)
 
 
-def test_writer_encodes_av1_with_lerobots_settings_and_h264_with_ours(tmp_path):
-    """An AV1 dataset written here matches LeRobot's writer (crf 30, SVT preset 12), not the encoder's defaults:
-    the same frames decode to the same bytes as ``bench codec``'s LeRobot setting."""
-    from contextvla.data.video import VideoFileWriter, decode_frames
-
+def test_writer_encodes_av1_with_lerobots_settings_not_the_encoders_defaults():
+    """An AV1 dataset written here matches LeRobot's writer (lerobot.configs.video.VideoEncoderConfig: crf 30,
+    SVT preset 12): by default, the bytes decode to what those explicit settings give, and SVT's own
+    defaults (no crf / preset given to the encoder) give other frames."""
     raw = smooth_frames(t=6, size=32)
-    for codec_name, setting in (("libsvtav1", "av1-crf30-420 (LeRobot's writer)"),
-                                ("libx264", "h264-crf20-420 (our writer)")):
-        path = tmp_path / f"{codec_name}.mp4"
-        w = VideoFileWriter(path, 20, 32, 32, codec=codec_name)
-        w.append(raw)
-        w.close()
-        ts = [k / 20 for k in range(len(raw))]
-        written = decode_frames(path, ts, 20, cache=False)
-        expected, _ = codec.roundtrip(raw, *codec.SETTINGS[setting])
-        assert np.array_equal(np.asarray(written), expected), codec_name
+    default, _ = codec.roundtrip(raw, codec="libsvtav1")
+    lerobot, _ = codec.roundtrip(raw, codec="libsvtav1", crf=30, preset=12)
+    assert np.array_equal(default, lerobot)
+    with tempfile.TemporaryDirectory() as tmp:  # SVT's own defaults, through PyAV directly
+        out_path = f"{tmp}/svt.mp4"
+        with av.open(out_path, "w") as out:
+            stream = out.add_stream("libsvtav1", rate=20, options={"g": "2"})
+            stream.height, stream.width, stream.pix_fmt = 32, 32, "yuv420p"
+            for f in raw:
+                out.mux(stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")))
+            out.mux(stream.encode())
+        with av.open(out_path) as inp:
+            svt = np.stack([fr.to_ndarray(format="rgb24") for fr in inp.decode(video=0)])
+    assert not np.array_equal(default, svt)

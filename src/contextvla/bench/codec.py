@@ -9,13 +9,13 @@ tasks (raw frames, as the simulator gives them at evaluation), encodes every cam
 setting through PyAV, decodes it, and reports per task, camera and setting: PSNR, mean / 99th
 percentile / max absolute error (0-255), the error of the chroma alone (the 4:2:0 formats keep one
 colour sample per 2x2 pixels) and the bytes per frame. JSON + a PNG (PSNR per setting, and one frame
-raw / decoded, enlarged).
+raw / decoded, enlarged). Frames go through the dataset writer's ``VideoFileWriter`` and the data loader's
+``decode_frames``, so what is measured is what training reads.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -24,40 +24,31 @@ from typing import Any
 import av
 import numpy as np
 
-# name -> (codec, options, pix_fmt); options as PyAV passes them to FFmpeg
-SETTINGS: dict[str, tuple[str, dict[str, str], str]] = {
-    "h264-crf20-420 (our writer)": ("libx264", {"crf": "20", "preset": "veryfast", "g": "2", "bf": "0"}, "yuv420p"),
-    "av1-crf30-420 (LeRobot's writer)": ("libsvtav1", {"crf": "30", "preset": "12", "g": "2"}, "yuv420p"),
-    "h264-crf20-444": ("libx264", {"crf": "20", "preset": "veryfast", "g": "2", "bf": "0"}, "yuv444p"),
-    "h264-crf0-444 (lossless but RGB<->YUV)": ("libx264", {"crf": "0", "preset": "veryfast", "g": "2", "bf": "0"},
-                                               "yuv444p"),
+# name -> the dataset writer's video settings (``data.video.VideoFileWriter``: codec, pix_fmt, crf, preset;
+# None: that codec's default in ``data.video.CODEC_DEFAULTS``, ours for h264 and LeRobot's for AV1)
+SETTINGS: dict[str, dict[str, Any]] = {
+    "h264-crf20-420 (our writer)": {"codec": "libx264", "pix_fmt": "yuv420p"},
+    "av1-crf30-420 (LeRobot's writer)": {"codec": "libsvtav1", "pix_fmt": "yuv420p"},
+    "h264-crf20-444": {"codec": "libx264", "pix_fmt": "yuv444p"},
+    "h264-crf0-444 (lossless but RGB<->YUV)": {"codec": "libx264", "pix_fmt": "yuv444p", "crf": 0},
 }
 
 
-def roundtrip(frames: np.ndarray, codec: str, options: dict[str, str], pix_fmt: str, fps: int = 20
-              ) -> tuple[np.ndarray, int]:
-    """(T, H, W, 3) uint8 -> the same frames encoded to an mp4 and decoded, and the file's bytes."""
+def roundtrip(frames: np.ndarray, fps: int = 20, **setting: Any) -> tuple[np.ndarray, int]:
+    """(T, H, W, 3) uint8 -> the same frames written as a dataset's mp4 would be (``VideoFileWriter`` with
+    ``setting``) and decoded by the data loader's decoder; and the file's bytes."""
+    from ..data.video import VideoFileWriter, decode_frames
+
+    codec = setting.get("codec", "libx264")
     if codec not in av.codecs_available:
         raise RuntimeError(f"this FFmpeg (PyAV {av.__version__}) has no {codec!r} encoder")
-    fd, path = tempfile.mkstemp(suffix=".mp4")
-    os.close(fd)
-    try:
-        with av.open(path, "w") as out:
-            stream = out.add_stream(codec, rate=fps, options=options)
-            stream.height, stream.width = frames.shape[1:3]
-            stream.pix_fmt = pix_fmt
-            for f in frames:
-                out.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")))
-            out.mux(stream.encode())
-        size = os.path.getsize(path)
-        with av.open(path) as inp:
-            decoded = np.stack([fr.to_ndarray(format="rgb24") for fr in inp.decode(video=0)])
-    finally:
-        os.remove(path)
-    if decoded.shape != frames.shape:
-        raise RuntimeError(f"{codec}: decoded {decoded.shape[0]} frames of {decoded.shape[1:]} for "
-                           f"{frames.shape[0]} of {frames.shape[1:]}")
-    return decoded, size
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frames.mp4"
+        writer = VideoFileWriter(path, fps, frames.shape[1], frames.shape[2], **setting)
+        writer.append(frames)
+        writer.close()
+        decoded = decode_frames(path, [k / fps for k in range(len(frames))], fps, cache=False)
+        return decoded, path.stat().st_size
 
 
 def _chroma(x: np.ndarray) -> np.ndarray:
@@ -90,11 +81,10 @@ def run_codec(tasks: list[str], *, image_size: int = 64, episodes: int = 1, seed
         for cam in cams:
             raw = np.concatenate([e[f"observation.images.{cam}"] for e in eps])
             for name in names:
-                codec, options, pix_fmt = SETTINGS[name]
                 t = time.perf_counter()
-                decoded, size = roundtrip(raw, codec, options, pix_fmt)
-                rows.append({"task": task, "camera": cam, "setting": name, "codec": codec, "pix_fmt": pix_fmt,
-                             "options": options, "frames": int(len(raw)), **fidelity(raw, decoded),
+                decoded, size = roundtrip(raw, **SETTINGS[name])
+                rows.append({"task": task, "camera": cam, "setting": name, **SETTINGS[name],
+                             "frames": int(len(raw)), **fidelity(raw, decoded),
                              "bytes_per_frame": round(size / len(raw), 1),
                              "ms_per_frame": round((time.perf_counter() - t) * 1e3 / len(raw), 2)})
                 if example is None or (task, cam) == example["key"]:
