@@ -18,7 +18,11 @@ plus ``train``: a few steps of the ``Trainer`` on a tiny generated dataset (its 
 final weights). Combinations the configuration rejects are listed under ``skipped`` with the reason.
 
 Each entry is the sha256 of the exact bytes (dtype, shape and data) and a few float summaries for
-diagnosis (sum, absolute max). Everything runs on one thread with fixed seeds, on the CPU.
+diagnosis (sum, absolute max). Everything runs on one thread with fixed seeds, on the CPU, with the
+kernels held to AVX2 (``PINNED_ISA``): torch, MKL and oneDNN otherwise pick AVX-512 kernels where the
+CPU has them, and those round differently (every digest differed on an AVX-512 machine), so without
+the pin the reference would hold only on the kind of machine that wrote it. The script re-runs itself
+with the pin when it is not set.
 ``tests/test_numerics_reference.py`` recomputes it and asserts bitwise equality: a refactor that
 changes no arithmetic keeps every digest.
 """
@@ -29,6 +33,7 @@ import argparse
 import hashlib
 import json
 import logging
+import os
 import sys
 import tempfile
 import warnings
@@ -38,6 +43,20 @@ from typing import Any
 import torch
 
 MODES = ("single", "full", "full_causal", "contextvla", "drop", "mem")
+# Read when torch / MKL / oneDNN load, so they must be in the environment before the process starts.
+PINNED_ISA = {"ATEN_CPU_CAPABILITY": "avx2", "MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+
+
+def isa_is_pinned() -> bool:
+    return all(os.environ.get(k) == v for k, v in PINNED_ISA.items())
+
+
+def isa_problem() -> str | None:
+    """Why this CPU cannot reproduce the reference (None: it can)."""
+    cap = torch.backends.cpu.get_cpu_capability()
+    if cap not in ("AVX2", "AVX512"):
+        return f"the reference is computed with AVX2 kernels; this CPU's torch capability is {cap!r}"
+    return None
 HEADS = ("flow", "fast", "dit")
 BACKBONES = ("tiny", "qwen_tiny")
 STEPS = 6
@@ -267,6 +286,13 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--write", help="compute and write the reference JSON here")
     g.add_argument("--check", help="compute and compare with this reference JSON (exit 1 on any difference)")
     args = p.parse_args(argv)
+    if not isa_is_pinned():
+        argv = sys.argv[1:] if argv is None else list(argv)
+        os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *argv],
+                  {**os.environ, **PINNED_ISA})
+    if isa_problem():
+        print(f"numerics_reference: {isa_problem()}", file=sys.stderr)
+        return 2
     result = compute(log=lambda s: print(s, file=sys.stderr))
     if args.write:
         Path(args.write).parent.mkdir(parents=True, exist_ok=True)
