@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from contextvla import ContextVLAConfig, ContextVLAPolicy, context
+from contextvla import ContextVLAConfig, ContextVLAPolicy, context, memory_path
 from contextvla.backbones import siglip_memory
 from helpers import fixed_noise, random_batch, with_changed_frame
 
@@ -131,7 +131,7 @@ def test_split_equals_the_joint_space_time_reference(tiny_config, layers, every,
     batch = pad_history(batch, cfg, torch.tensor([[True, False, False, False], [False, False, False, False]]))
     obs = policy.prepare_observation(batch)
     with torch.no_grad():
-        split = context.memory_tokens(policy.backbone, policy.config, obs["images"], obs["frame_pad"])
+        split = memory_path.memory_tokens(policy.backbone, policy.config, obs["images"], obs["frame_pad"])
         ref = reference_tokens(policy, obs["images"], obs["frame_pad"])
     torch.testing.assert_close(split, ref, atol=1e-5, rtol=1e-5)
 
@@ -141,11 +141,11 @@ def test_past_is_frame_causal_and_views_are_independent(tiny_config):
     bb, cfg = policy.backbone, policy.config
     batch = random_batch(tiny_config)
     obs = policy.prepare_observation(batch)
-    feats = context.memory_features(bb, cfg, obs["images"])
+    feats = memory_path.memory_features(bb, cfg, obs["images"])
     with torch.no_grad():
-        past = context.memory_past(bb, cfg, feats[:, :-1], obs["frame_pad"][:, :-1])
+        past = memory_path.memory_past(bb, cfg, feats[:, :-1], obs["frame_pad"][:, :-1])
         changed = policy.prepare_observation(with_changed_frame(batch, cfg, 2))  # the newest past frame
-        past2 = context.memory_past(bb, cfg, context.memory_features(bb, cfg, changed["images"])[:, :-1],
+        past2 = memory_path.memory_past(bb, cfg, memory_path.memory_features(bb, cfg, changed["images"])[:, :-1],
                                     changed["frame_pad"][:, :-1])
     assert len(past.kv) == len(cfg.mem_temporal_layers) == 2
     for (k, v), (k2, v2) in zip(past.kv, past2.kv):  # (B*V, P, H, S, d)
@@ -156,9 +156,9 @@ def test_past_is_frame_causal_and_views_are_independent(tiny_config):
     wrist["observation.images.wrist"][:, :-1] = torch.rand_like(wrist["observation.images.wrist"][:, :-1])
     p = tiny_config.tokens_per_view
     with torch.no_grad():
-        a = context.memory_tokens(bb, cfg, obs["images"], obs["frame_pad"])
+        a = memory_path.memory_tokens(bb, cfg, obs["images"], obs["frame_pad"])
         o = policy.prepare_observation(wrist)
-        w = context.memory_tokens(bb, cfg, o["images"], o["frame_pad"])
+        w = memory_path.memory_tokens(bb, cfg, o["images"], o["frame_pad"])
     assert torch.equal(a[:, :p], w[:, :p]) and not torch.equal(a[:, p:], w[:, p:])
 
 

@@ -140,6 +140,10 @@ class ContextVLAConfig:
     num_frames: int = 8  # k + 1 (history + current)
     frame_stride: int = 1  # control steps between two consecutive frames of the window
     compress_layer: int = 2  # n: past frames are pooled into one context token at the input of block n
+    # False: the action decoder attends to no past-frame token (in blocks < n the expert otherwise reads
+    # the past frames' keys, as pi0's shared attention does), so the past reaches it only through m and
+    # the current tokens. A diagnostic on trained weights or a training variant (context.decoder_keys).
+    decoder_sees_past: bool = True
     # --- mode="mem": MEM-style video memory in the SigLIP tower (backbones/siglip_memory.py) ----
     # Vision layer i (0-based) is a space-time layer when (i + 1) % mem_temporal_every == 0. The
     # reference (LeRobot pi05 ``use_visual_memory``, after MEM) uses 4, with ``memory_frames=6`` and
@@ -239,6 +243,13 @@ class ContextVLAConfig:
             bad(f"frame_stride={self.frame_stride} must be >= 1")
         self._validate_heads(bad)
         self._validate_memory(bad)
+        if not self.decoder_sees_past and self.past_layers == 0:
+            bad(f"decoder_sees_past=False: mode={self.mode!r} with num_frames={self.num_frames} puts no past frame "
+                "in the VLM blocks, so there is nothing to hide from the decoder (use contextvla, drop, full or "
+                "full_causal with num_frames > 1)")
+        if not self.decoder_sees_past and self.action_head == "dit":
+            bad("decoder_sees_past=False: the dit head reads only the last block's [m, current frame, text], "
+                "never a past frame's keys, so there is nothing to hide from it")
         if self.mode_spec.past == TO_N and not 1 <= self.compress_layer < self.num_layers:
             bad(
                 f"compress_layer={self.compress_layer} must be in [1, {self.num_layers - 1}] "

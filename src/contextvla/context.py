@@ -53,8 +53,18 @@ PaliGemma it differs from ``single`` in blocks < n, where the current frame does
 ``mem`` (MEM-style video memory): every ``mem_temporal_every``-th SigLIP layer attends across
 frames per patch position, frame-causally (``backbones/siglip_memory.py``); only the current
 frame's P tokens per view reach the VLM, at ``single``'s slots, and everything after the vision
-tower is ``single``'s path. Its past is cacheable too: ``memory_past`` keeps the past frames'
-keys/values at the space-time layers, ``memory_current`` runs the current frame against them.
+tower is ``single``'s path (the tower's stages: ``memory_path.py``). Its past is cacheable too:
+``memory_past`` keeps the past frames' keys/values at the space-time layers, ``memory_current`` runs
+the current frame against them.
+
+What the decoder sees: a suffix (pi0's action expert, FAST tokens) attends to every block's keys
+under ``Prefix.valid``, by default the VLM's own key validity, so in blocks < n it reads the past
+frames' keys directly, as pi0's shared attention does. ``decoder_sees_past=False`` hides every
+past-frame key from it (``decoder_keys``): the past then reaches the actions only through what the
+VLM's own tokens (``m``, the current frame, the text) took from it. The VLM's computation is
+unchanged, so it is a diagnostic that can be applied to trained weights. The DiT head reads only
+the last block's hidden states ``[m?, current frame, text]`` (``Prefix.hidden``), so for it the past
+is always indirect.
 
 Computation: the past can be cached when, in the blocks it goes through, it never attends to the
 current frame or the text (``past_is_cacheable``: every such block uses ``causal``, or the
@@ -86,6 +96,7 @@ from torch import nn
 from . import modes
 from .backbones.base import NATIVE_ATTENTION, VLMBackbone
 from .config import ContextVLAConfig
+from .memory_path import memory_current, memory_features, memory_past
 from .modes import CAUSAL, CURRENT, JOINT, MEMORY, NATIVE, SPLIT, Plan
 
 CONTEXT, VISUAL, TEXT = 0, 1, 2
@@ -157,6 +168,15 @@ def attention_mask(rule: str, native: str, keys: Tokens, queries: int) -> torch.
         raise ValueError(f"attention rule {rule!r} is not one of {(NATIVE, CAUSAL)}")
     itself = order[None, :] == q_order[:, None]
     return (allow[None] & keys.valid[:, None, :]) | itself[None]
+
+
+def decoder_keys(cfg: ContextVLAConfig, keys: Tokens) -> torch.Tensor:
+    """(B, len(keys)) bool: which of a block's keys the decoder heads may attend to; with
+    ``decoder_sees_past=False``, no past frame's visual token."""
+    if cfg.decoder_sees_past:
+        return keys.valid
+    past = (keys.kind == VISUAL) & (keys.frame < cfg.num_frames - 1)
+    return keys.valid & ~past[None]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -331,7 +351,7 @@ def _run(backbone: nn.Module, cfg: ContextVLAConfig, h: torch.Tensor, pos: torch
             mask, rule_of_mask = attention_mask(rule, native, key_tokens, len(toks)), rule
         h, k, v = _block(layer, h, cos, sin, mask, past.kv[i] if past is not None else None, checkpoint)
         kv.append((k, v))
-        valid.append(key_tokens.valid)
+        valid.append(decoder_keys(cfg, key_tokens))
         lengths.append(n_past_keys + h.shape[1])
     h, toks = h[:, own_past:], toks[own_past:]  # a joint pass with no compression keeps the past to the end
     return Prefix(kv=kv, valid=valid, hidden=backbone.final_norm(h), hidden_valid=toks.valid, kinds=toks.kind,
@@ -419,52 +439,6 @@ def encode_call(backbone: nn.Module, cfg: ContextVLAConfig, how: Plan, current: 
         return encode_joint(backbone, cfg, window, frame_pad, text_embeds, text_valid, checkpoint)
     return encode_current(backbone, cfg, past if how.path == SPLIT else None, current, text_embeds, text_valid,
                           checkpoint)
-
-
-# ----------------------------------------------------------------------------------------------
-# mode="mem": MEM-style video memory in the vision tower (camera views are independent videos)
-# ----------------------------------------------------------------------------------------------
-def memory_features(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor) -> torch.Tensor:
-    """(B, T, V, 3, H, W) in [0, 1] -> (B, T, V*P, Dv): each frame through the vision layers before the
-    first space-time layer (window-independent: computed once per frame)."""
-    b, t, v = images.shape[:3]
-    feats = backbone.memory_features(images.flatten(0, 2), cfg.mem_temporal_layers)
-    return feats.reshape(b, t, v * feats.shape[1], feats.shape[2])
-
-
-def _per_view(x: torch.Tensor, views: int) -> torch.Tensor:
-    """(B, ..., V*P, D) -> (B*V, ..., P, D): one video per camera view."""
-    b, mid, d = x.shape[0], x.shape[1:-2], x.shape[-1]
-    x = x.reshape(b, *mid, views, -1, d).movedim(-3, 1)
-    return x.reshape(b * views, *mid, x.shape[-2], d)
-
-
-def memory_past(backbone: nn.Module, cfg: ContextVLAConfig, feats: torch.Tensor, past_pad: torch.Tensor,
-                checkpoint: bool = False):
-    """The past frames' keys/values at the space-time layers (``siglip_memory.TemporalCache``).
-
-    feats: (B, T-1, V*P, Dv) ``memory_features`` of the past frames; past_pad: (B, T-1) bool."""
-    views = len(cfg.cameras)
-    pad = past_pad.repeat_interleave(views, dim=0)
-    return backbone.memory_past(_per_view(feats, views), pad, cfg.mem_temporal_layers, checkpoint)
-
-
-def memory_current(backbone: nn.Module, cfg: ContextVLAConfig, past, feat: torch.Tensor,
-                   checkpoint: bool = False) -> torch.Tensor:
-    """(B, V*P, Dv) current-frame features -> (B, V*P, D) image tokens, attending to ``past`` (None: no history)."""
-    views = len(cfg.cameras)
-    b = feat.shape[0]
-    tokens = backbone.memory_current(_per_view(feat, views), past, cfg.mem_temporal_layers, checkpoint)
-    return tokens.reshape(b, views * tokens.shape[1], tokens.shape[2])
-
-
-def memory_tokens(backbone: nn.Module, cfg: ContextVLAConfig, images: torch.Tensor, frame_pad: torch.Tensor,
-                  checkpoint: bool = False) -> torch.Tensor:
-    """(B, T, V, 3, H, W), frame_pad (B, T) -> (B, V*P, D): the current frame's tokens with the history
-    folded in by the vision tower (``memory_past`` then ``memory_current``)."""
-    feats = memory_features(backbone, cfg, images)
-    past = memory_past(backbone, cfg, feats[:, :-1], frame_pad[:, :-1], checkpoint) if feats.shape[1] > 1 else None
-    return memory_current(backbone, cfg, past, feats[:, -1], checkpoint)
 
 
 # ----------------------------------------------------------------------------------------------

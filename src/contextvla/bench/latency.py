@@ -14,7 +14,7 @@ interleaved rep by rep (a slow moment on a shared machine hits every row alike).
   current frame's tokens to the VLM), uncached ``predict_action_chunk``;
 - ``mem+cache``: the same through ``StreamingPolicy``: the critical path is the vision tower on the
   current frame attending to the past frames' cached keys/values, then single's VLM path; the
-  past's preparation (its frames' features, ``context.memory_past``) is off the path.
+  past's preparation (its frames' features, ``memory_path.memory_past``) is off the path.
   Backbones without a SigLIP tower (Qwen2.5-VL) skip the two ``mem`` rows (``skipped_rows``).
 
 A phase breakdown (vision tower, past frames through blocks < past_layers, current frame + text
@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from .. import context
+from .. import context, memory_path
 from ..config import ContextVLAConfig
 from ..history import FrameHistory
 from ..modes import CURRENT, JOINT, MEMORY, SPLIT
@@ -246,9 +246,9 @@ def phase_table(views: dict[str, Any], batch: dict[str, Any], noise: torch.Tenso
              "contextvla": (ctx, batch, None), "contextvla+cache": (ctx, batch, cached)}
     if "mem" in views:
         mem = views["mem"]
-        feats = context.memory_features(mem.backbone, mem.config, obs["images"][:, :-1])
+        feats = memory_path.memory_features(mem.backbone, mem.config, obs["images"][:, :-1])
         with torch.no_grad():
-            mem_past = context.memory_past(mem.backbone, mem.config, feats, obs["frame_pad"][:, :-1])
+            mem_past = memory_path.memory_past(mem.backbone, mem.config, feats, obs["frame_pad"][:, :-1])
         cases.update({"mem": (mem, batch, None), "mem+cache": (mem, batch, mem_past)})
     samples: dict[str, list[dict[str, float]]] = {k: [] for k in cases}
     for _ in range(reps):

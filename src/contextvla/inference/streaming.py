@@ -24,9 +24,9 @@ Timeline (frame_stride s, a call every N = n_action_steps control steps, a frame
 - Modes: ``single`` (nothing to cache), ``full_causal`` (the past through all blocks),
   ``contextvla`` and ``drop`` (the past through blocks < n), ``full`` on a natively causal
   backbone (Qwen2.5-VL), and ``mem``: there the per-frame work kept in the history is the vision
-  tower up to its first space-time layer (``context.memory_features``), the prepared past is the
-  past frames' keys/values at the space-time layers (``context.memory_past``), and the call runs
-  the current frame through the rest of the tower attending to them (``context.memory_current``),
+  tower up to its first space-time layer (``memory_path.memory_features``), the prepared past is the
+  past frames' keys/values at the space-time layers (``memory_path.memory_past``), and the call runs
+  the current frame through the rest of the tower attending to them (``memory_path.memory_current``),
   then the VLM on [current frame, text] as ``single`` does. ``full`` on PaliGemma attends
   bidirectionally over every frame, the current one and the text, so its past cannot be computed
   before the current frame: the wrapper says so (a warning at construction, ``caches_past`` False,
