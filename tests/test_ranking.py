@@ -73,11 +73,34 @@ def test_a_cell_is_done_from_its_records_alone_and_only_with_its_settings(tmp_pa
     _fake_trained(s, ctx)
     _fake_eval(ranking.eval_dir(s, ctx), [1, 1, 1, 1], s.eval_seeds)
     assert not ranking.cell_done(s, ctx)  # a contextvla run is also inspected
-    _fake_eval(ranking.eval_dir(s, ctx, masked=True), [1, 0, 1, 1], s.eval_seeds)
+    _fake_eval(ranking.eval_dir(s, ctx, "m-masked"), [1, 0, 1, 1], s.eval_seeds)
     d = ranking.inspect_dir(s, ctx)
     d.mkdir(parents=True)
     (d / "inspect.json").write_text(json.dumps({"attention": {}, "probe": {}}))
     assert ranking.cell_done(s, ctx)
+    # the other path ablations need the checkpoint, which is gone: they are reported as left out, not faked
+    assert [n for n, _ in ranking.missing_ablations(s, ctx)] == ["past-hidden", "m-masked-past-hidden"]
+    assert ranking.evaluate_ablations(s, ctx) == ["past-hidden", "m-masked-past-hidden"]
+    assert not ranking.eval_dir(s, ctx, "past-hidden").exists()
+
+
+def test_path_ablations_in_the_report(tmp_path):
+    s = ranking.settings_from_args(_args(out=tmp_path, eval_episodes=4, regimes=["scratch-demo"], tasks=["clench"]))
+    tmp_path.mkdir(exist_ok=True)
+    (tmp_path / "protocol.json").write_text(json.dumps(ranking.protocol_record(s)))
+    ctx, drop = (ranking.Cell("scratch-demo", "clench", m, 0) for m in ("contextvla", "drop"))
+    _fake_eval(ranking.eval_dir(s, ctx), [1, 1, 1, 1], s.eval_seeds)
+    _fake_eval(ranking.eval_dir(s, ctx, "m-masked"), [1, 1, 1, 0], s.eval_seeds)
+    _fake_eval(ranking.eval_dir(s, ctx, "past-hidden"), [0, 0, 0, 0], s.eval_seeds)
+    _fake_eval(ranking.eval_dir(s, drop), [1, 0, 1, 0], s.eval_seeds)
+    _fake_eval(ranking.eval_dir(s, drop, "past-hidden"), [0, 0, 1, 0], s.eval_seeds)
+    md = ranking_report.write(tmp_path)
+    rec = json.loads((tmp_path / "results.json").read_text())
+    paths = {(d["method"], d["seed"]): d["ablations"] for d in rec["paths"]}
+    assert paths[("contextvla", 0)]["past-hidden"] == {"k": 0, "p": pytest.approx(0.125)}
+    assert "m-masked-past-hidden" not in paths[("contextvla", 0)] and paths[("drop", 0)]["past-hidden"]["k"] == 1
+    assert "## Which path the past takes" in md
+    assert "| scratch-demo | clench | contextvla | 0 | 4/4 | 3/4 (1.00) | 0/4 (0.12) | - |" in md
 
 
 def test_report_from_records(tmp_path):
@@ -175,6 +198,13 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
     masked = json.loads((tmp_path / "eval" / "scratch-deep" / "clench" / "contextvla-m-masked" / "s0" /
                          "results.json").read_text())
     assert masked["policy_info"]["mode"] == "drop"
+    for regime in ranking.REGIMES:  # the path ablations, on the same weights
+        for method, ablations in ranking.PATH_ABLATIONS.items():
+            for name, kw in ablations:
+                info = json.loads((tmp_path / "eval" / regime / "clench" / f"{method}-{name}" / "s0" /
+                                   "results.json").read_text())["policy_info"]
+                assert info["mode"] == kw.get("mode", method), (regime, method, name)
+                assert info["decoder_sees_past"] is kw.get("decoder_sees_past", True), (regime, method, name)
     md = (tmp_path / "results.md").read_text()
     assert "## finetune-deep" in md and "## The pretrained base by itself" in md and "What the context token" in md
 

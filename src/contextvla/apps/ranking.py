@@ -23,6 +23,13 @@ numbers, and paired seed x episode bootstrap tests (:mod:`contextvla.eval.seed_s
 contextvla run, ``contextvla inspect`` records what its context token carries (attention mass, a
 linear probe of the task phase, success with ``m`` unattendable).
 
+Which path the past takes (:data:`PATH_ABLATIONS`): the same weights are evaluated again with one
+path from the past to the actions closed: ``m`` unattendable (``mode=drop``), the decoder kept from
+the past frames' keys in blocks < n (``decoder_sees_past=False``), or both (then the past reaches the
+actions only through the current frame's attention in blocks < n); ``drop`` runs with the decoder kept
+from the past. They need the checkpoint, so they run while it exists (after training, or for finished
+runs whose checkpoint is still on disk); ``m-masked`` is part of a contextvla run being done.
+
 Order and resume: the base first, then seed-major (every cell's seed 0 before any seed 1), the
 fine-tuned regime first within a seed, so an interrupted grid holds whole seeds. A run is done
 when its evaluation (and, for contextvla, its inspection) is on disk with these settings; its
@@ -56,6 +63,12 @@ EVAL_SEED = 10_000
 FRAMES, N = 8, 2
 DEMOS = 120  # demonstrations per fine-tuning task (generation seed 0), as in `reproduce`
 EVAL_MAX_STEPS: int | None = None  # None: the task's episode length (tests shorten it)
+# Per method: (name, config overrides) of the evaluations with one path from the past closed.
+PATH_ABLATIONS: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
+    "contextvla": (("m-masked", {"mode": "drop"}), ("past-hidden", {"decoder_sees_past": False}),
+                   ("m-masked-past-hidden", {"mode": "drop", "decoder_sees_past": False})),
+    "drop": (("past-hidden", {"decoder_sees_past": False}),),
+}
 
 
 @dataclass(frozen=True)
@@ -191,8 +204,9 @@ def run_dir(s: Settings, c: Cell) -> Path:
     return s.out / "runs" / c.regime / c.task / c.method / f"s{c.seed}"
 
 
-def eval_dir(s: Settings, c: Cell, masked: bool = False) -> Path:
-    return s.out / "eval" / c.regime / c.task / (c.method + ("-m-masked" if masked else "")) / f"s{c.seed}"
+def eval_dir(s: Settings, c: Cell, ablation: str = "") -> Path:
+    """Where a run's evaluation goes; ``ablation``: a name of :data:`PATH_ABLATIONS` (the same weights)."""
+    return s.out / "eval" / c.regime / c.task / (c.method + (f"-{ablation}" if ablation else "")) / f"s{c.seed}"
 
 
 def inspect_dir(s: Settings, c: Cell) -> Path:
@@ -229,8 +243,24 @@ def cell_done(s: Settings, c: Cell) -> bool:
 
 def inspected(s: Settings, c: Cell) -> bool:
     rec = read_json(inspect_dir(s, c) / "inspect.json")
-    masked = read_json(eval_dir(s, c, masked=True) / "results.json")
+    masked = read_json(eval_dir(s, c, "m-masked") / "results.json")
     return bool(rec) and masked.get("seeds") == s.eval_seeds
+
+
+def missing_ablations(s: Settings, c: Cell) -> list[tuple[str, dict[str, Any]]]:
+    return [(name, kw) for name, kw in PATH_ABLATIONS.get(c.method, ())
+            if read_json(eval_dir(s, c, name) / "results.json").get("seeds") != s.eval_seeds]
+
+
+def evaluate_ablations(s: Settings, c: Cell) -> list[str]:
+    """The path ablations not yet on disk, while the checkpoint exists; returns those left undone."""
+    ckpt = run_dir(s, c) / "final"
+    todo = missing_ablations(s, c)
+    if not (ckpt / "model.safetensors").is_file():
+        return [name for name, _ in todo]
+    for name, kw in todo:
+        _evaluate(ckpt, c.task, eval_dir(s, c, name), s, name=name, policy_kwargs=kw)
+    return []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,9 +332,9 @@ def _evaluate(ckpt: Path, task: str, out: Path, s: Settings, name: str, policy_k
 def inspect_run(s: Settings, c: Cell) -> None:
     """``contextvla inspect`` on a contextvla checkpoint, and its success with ``m`` unattendable."""
     ckpt = run_dir(s, c) / "final"
-    masked = eval_dir(s, c, masked=True)
+    masked = eval_dir(s, c, "m-masked")
     if read_json(masked / "results.json").get("seeds") != s.eval_seeds:
-        _evaluate(ckpt, c.task, masked, s, name="m-masked", policy_kwargs={"mode": "drop"})
+        _evaluate(ckpt, c.task, masked, s, name="m-masked", policy_kwargs=dict(PATH_ABLATIONS["contextvla"][0][1]))
     out = inspect_dir(s, c)
     if not (out / "inspect.json").is_file():
         cmd = [sys.executable, "-m", "contextvla", "inspect", "--policy", str(ckpt), "--task", c.task,
@@ -331,6 +361,7 @@ def finish(s: Settings, c: Cell) -> None:
         _evaluate(ckpt, c.task, eval_dir(s, c), s, name=c.method)
     if c.method == "contextvla" and not inspected(s, c):
         inspect_run(s, c)
+    evaluate_ablations(s, c)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -388,6 +419,13 @@ def run(args: argparse.Namespace) -> int:
             ensure_base(s)
         todo = [c for c in cells if not cell_done(s, c)]
         by_key = {c.key: c for c in todo}
+        gone = {}
+        for c in cells:  # finished runs: their path ablations while the checkpoint is still there
+            if c.key not in by_key and missing_ablations(s, c):
+                gone[c.key] = evaluate_ablations(s, c)
+        if any(gone.values()):
+            print("  path ablations left out (checkpoint gone): "
+                  + "; ".join(f"{k}: {', '.join(v)}" for k, v in gone.items() if v))
 
         def finished(tr: TrainRun) -> None:
             finish(s, by_key[tr.name])

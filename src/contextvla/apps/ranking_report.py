@@ -42,7 +42,7 @@ def collect(out: Path) -> dict[str, Any]:
     lo, hi = proto["eval_seeds"]
     eval_seeds = list(range(lo, hi + 1))
     cells: dict[str, dict[str, dict[str, dict[int, list[bool]]]]] = {}
-    diagnostics = []
+    diagnostics, paths = [], []
     for regime, r in proto["regimes"].items():
         for task in proto["tasks"]:
             for m in r["methods"]:
@@ -52,6 +52,11 @@ def collect(out: Path) -> dict[str, Any]:
                     if got is not None:
                         found[seed] = got
                 cells.setdefault(regime, {}).setdefault(task, {})[m] = found
+                for seed in found:
+                    row = _paths(out / "eval" / regime / task, m, seed, found[seed], eval_seeds)
+                    if row:
+                        paths.append({"regime": regime, "task": task, "method": m, "seed": seed,
+                                      "success": sum(found[seed]), "n": len(found[seed]), "ablations": row})
                 if m == "contextvla":
                     for seed in found:
                         masked = _successes(out / "eval" / regime / task / f"{m}-m-masked" / f"s{seed}" /
@@ -59,7 +64,19 @@ def collect(out: Path) -> dict[str, Any]:
                         insp = read_json(out / "inspect" / regime / task / m / f"s{seed}" / "inspect.json")
                         diagnostics.append(_diagnostic(regime, task, seed, found[seed], masked, insp))
     base = {task: _successes(out / "base" / "eval" / task / "results.json", eval_seeds) for task in proto["tasks"]}
-    return {"protocol": proto, "cells": cells, "diagnostics": diagnostics, "base": base}
+    return {"protocol": proto, "cells": cells, "diagnostics": diagnostics, "paths": paths, "base": base}
+
+
+def _paths(task_dir: Path, method: str, seed: int, plain: list[bool], eval_seeds: list[int]) -> dict[str, Any]:
+    """The run's path ablations found on disk: successes and McNemar's exact p against the plain run."""
+    from .ranking import PATH_ABLATIONS
+
+    out = {}
+    for name, _ in PATH_ABLATIONS.get(method, ()):
+        got = _successes(task_dir / f"{method}-{name}" / f"s{seed}" / "results.json", eval_seeds)
+        if got is not None:
+            out[name] = {"k": sum(got), "p": mcnemar_exact_p(plain, got)}
+    return out
 
 
 def _diagnostic(regime: str, task: str, seed: int, plain: list[bool], masked: list[bool] | None,
@@ -233,6 +250,23 @@ def markdown(data: dict[str, Any], nums: dict[str, Any]) -> str:
             lines.append(f"| {d['regime']} | {d['task']} | {d['seed']} | {d['success']}/{d['n']} | {masked} | {mass} "
                          f"| {probe} |")
         lines.append("")
+    if any(set(d["ablations"]) - {"m-masked"} for d in data.get("paths", [])):
+        from .ranking import PATH_ABLATIONS
+
+        names = list(dict.fromkeys(n for abl in PATH_ABLATIONS.values() for n, _ in abl))
+        lines += ["## Which path the past takes to the actions (the same weights, one path closed)", "",
+                  "m-masked: nothing attends to m (`mode=drop`); past-hidden: the action decoder attends to no "
+                  "past-frame key in blocks < n (`decoder_sees_past=false`); m-masked-past-hidden (and "
+                  "past-hidden on drop): the past reaches the actions only through the current frame's attention "
+                  "in blocks < n. McNemar's exact p against the run itself (successes / episodes).", "",
+                  "| regime | task | method | seed | success | " + " | ".join(names) + " |",
+                  "|---" * (len(names) + 5) + "|"]
+        for d in sorted(data["paths"], key=lambda d: (d["regime"], d["task"], d["method"], d["seed"])):
+            cols = [f"{d['ablations'][n]['k']}/{d['n']} ({_p(d['ablations'][n]['p'])})" if n in d["ablations"]
+                    else "-" for n in names]
+            lines.append(f"| {d['regime']} | {d['task']} | {d['method']} | {d['seed']} | {d['success']}/{d['n']} | "
+                         + " | ".join(cols) + " |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -292,6 +326,7 @@ def write(out: Path) -> str:
     md = markdown(data, nums)
     (out / "results.md").write_text(md)
     (out / "results.json").write_text(json.dumps({"numbers": nums, "diagnostics": data["diagnostics"],
+                                                  "paths": data["paths"],
                                                   "base": data["base"], "protocol": data["protocol"]}, indent=1) + "\n")
     plot(data, nums, out / "ranking.png")
     return md

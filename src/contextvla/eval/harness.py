@@ -410,7 +410,8 @@ def _policy_info(policy: Any, run: _Run) -> dict[str, Any]:
     d: dict[str, Any] = {"class": type(policy).__name__, "conventions": conventions_of(policy),
                          "max_steps": run.max_steps, "camera_map": run.camera_map,
                          "resize_to": list(run.image_size) if run.image_size else None}
-    for key in ("mode", "num_frames", "frame_stride", "action_horizon", "n_action_steps", "cameras", "image_size"):
+    for key in ("mode", "decoder_sees_past", "num_frames", "frame_stride", "action_horizon", "n_action_steps",
+                "cameras", "image_size"):
         v = getattr(cfg, key, None)
         if v is not None:
             d[key] = list(v) if isinstance(v, tuple) else v
