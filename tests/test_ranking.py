@@ -99,7 +99,7 @@ def test_path_ablations_in_the_report(tmp_path):
     paths = {(d["method"], d["seed"]): d["ablations"] for d in rec["paths"]}
     assert paths[("contextvla", 0)]["past-hidden"] == {"k": 0, "p": pytest.approx(0.125)}
     assert "m-masked-past-hidden" not in paths[("contextvla", 0)] and paths[("drop", 0)]["past-hidden"]["k"] == 1
-    assert "## Which path the past takes" in md
+    assert "## Which path the past takes" in md and (tmp_path / "paths.png").read_bytes()[:4] == b"\x89PNG"
     assert "| scratch-demo | clench | contextvla | 0 | 4/4 | 3/4 (1.00) | 0/4 (0.12) | - |" in md
 
 

@@ -258,7 +258,8 @@ def markdown(data: dict[str, Any], nums: dict[str, Any]) -> str:
                   "m-masked: nothing attends to m (`mode=drop`); past-hidden: the action decoder attends to no "
                   "past-frame key in blocks < n (`decoder_sees_past=false`); m-masked-past-hidden (and "
                   "past-hidden on drop): the past reaches the actions only through the current frame's attention "
-                  "in blocks < n. McNemar's exact p against the run itself (successes / episodes).", "",
+                  "in blocks < n. McNemar's exact p against the run itself (successes / episodes); plot: "
+                  "[paths.png](paths.png).", "",
                   "| regime | task | method | seed | success | " + " | ".join(names) + " |",
                   "|---" * (len(names) + 5) + "|"]
         for d in sorted(data["paths"], key=lambda d: (d["regime"], d["task"], d["method"], d["seed"])):
@@ -318,8 +319,47 @@ def plot(data: dict[str, Any], nums: dict[str, Any], path: Path) -> Path | None:
     return path
 
 
+def plot_paths(data: dict[str, Any], path: Path) -> Path | None:
+    """One bar group per run with path ablations: its success, then with each path from the past closed."""
+    rows = sorted(data.get("paths", []), key=lambda d: (d["regime"], d["task"], d["method"], d["seed"]))
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .ranking import PATH_ABLATIONS
+
+    names = ["run", *dict.fromkeys(n for abl in PATH_ABLATIONS.values() for n, _ in abl)]
+    colors = {"run": "#444444", "m-masked": "#1f77b4", "past-hidden": "#ff7f0e", "m-masked-past-hidden": "#2ca02c"}
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.9 * len(rows) + 1.5), 3.6), dpi=120)
+    width = 0.8 / len(names)
+    for j, name in enumerate(names):
+        xs, ys = [], []
+        for i, d in enumerate(rows):
+            k = d["success"] if name == "run" else d["ablations"].get(name, {}).get("k")
+            if k is not None:
+                xs.append(i + (j - (len(names) - 1) / 2) * width)
+                ys.append(100 * k / d["n"])
+        ax.bar(xs, ys, width, color=colors.get(name, f"C{j}"), label=name)
+    ax.set_xticks(np.arange(len(rows)), [f"{d['regime']}\n{d['task']} {d['method']} s{d['seed']}" for d in rows],
+                  rotation=30, ha="right", fontsize=7)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("the same weights with one path from the past closed", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def write(out: Path) -> str:
-    """Rewrite ``results.md``, ``results.json`` and ``ranking.png`` in ``out``; returns the markdown."""
+    """Rewrite ``results.md``, ``results.json``, ``ranking.png`` and ``paths.png`` in ``out``; returns the
+    markdown."""
     out = Path(out)
     data = collect(out)
     nums = numbers(data)
@@ -329,5 +369,6 @@ def write(out: Path) -> str:
                                                   "paths": data["paths"],
                                                   "base": data["base"], "protocol": data["protocol"]}, indent=1) + "\n")
     plot(data, nums, out / "ranking.png")
+    plot_paths(data, out / "paths.png")
     return md
 
