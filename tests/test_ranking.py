@@ -20,8 +20,9 @@ def _args(**kw):
 def test_plan_is_seed_major_with_the_finetuned_regime_first():
     s = ranking.settings_from_args(_args(seeds=["0,1"]))
     cells = ranking.plan(s)
-    assert s.regimes == ["finetune-deep", "scratch-deep", "scratch-demo"] and s.tasks == list(ranking.TASKS)
-    per_seed = 3 * (4 + 2 + 2)
+    assert s.regimes == ["finetune-deep", "finetune-via-m", "scratch-deep", "scratch-demo"]
+    assert s.tasks == list(ranking.TASKS)
+    per_seed = 3 * (4 + 2 + 2 + 2)
     assert len(cells) == 2 * per_seed and all(c.seed == 0 for c in cells[:per_seed])
     assert [c.key for c in cells[:5]] == ["finetune-deep/pnp-twice/single/s0", "finetune-deep/pnp-twice/full/s0",
                                           "finetune-deep/pnp-twice/contextvla/s0", "finetune-deep/pnp-twice/drop/s0",
@@ -43,6 +44,19 @@ def test_train_runs_carry_the_regime_the_method_and_the_base(tmp_path):
     cmd = train_command(sc, sc.preset, sc.steps)
     assert sc.preset == "cpu-demo" and sc.steps == 1500 and not any(c.startswith("init_from") for c in cmd)
     assert sc.run_dir == tmp_path / "runs" / "scratch-demo" / "clench" / "drop" / "s0"
+    vm = ranking.train_run(s, ranking.Cell("finetune-via-m", "clench", "contextvla", 0))
+    cmd = train_command(vm, vm.preset, vm.steps)
+    assert "policy.decoder_sees_past=false" in cmd and any(c.startswith("init_from=") for c in cmd)
+    assert [c for c in cmd if c not in train_command(ft, ft.preset, ft.steps) and not c.startswith("output_dir=")] == [
+        "policy.decoder_sees_past=false", "seed=0"]  # finetune-deep's run but for the closed path (and the seed)
+
+
+def test_path_ablations_skip_what_the_regime_already_closed():
+    names = lambda regime, method: [n for n, _ in ranking.ablations(ranking.Cell(regime, "clench", method, 0))]  # noqa: E731
+    assert names("finetune-deep", "contextvla") == ["m-masked", "past-hidden", "m-masked-past-hidden"]
+    assert names("finetune-deep", "drop") == ["past-hidden"]
+    assert names("finetune-via-m", "contextvla") == ["m-masked"]  # its decoder never sees the past keys
+    assert names("finetune-via-m", "drop") == [] and names("scratch-demo", "single") == []
 
 
 def _fake_eval(path, successes, seeds):
@@ -144,7 +158,7 @@ def test_errors_and_dry_run(tmp_path, capsys):
     assert "repeats a seed" in capsys.readouterr().err
     assert main(["reproduce", "--protocol", "ranking", "--seeds", "1", "--dry-run", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "24 run(s), 0 already done" in out and out.count("contextvla train --preset") == 24
+    assert "30 run(s), 0 already done" in out and out.count("contextvla train --preset") == 30
     assert not (tmp_path / "protocol.json").exists()
 
 
@@ -179,7 +193,7 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
             "--out", str(tmp_path)]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert "8 run(s), 0 already done" in text
+    assert "10 run(s), 0 already done" in text
     base = tmp_path / "base" / "run" / "final"
     cfg = json.loads((base / "config.json").read_text())
     assert cfg["mode"] == "single" and cfg["num_frames"] == 1 and cfg["preset"] == "deep"
@@ -199,12 +213,13 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
                          "results.json").read_text())
     assert masked["policy_info"]["mode"] == "drop"
     for regime in ranking.REGIMES:  # the path ablations, on the same weights
-        for method, ablations in ranking.PATH_ABLATIONS.items():
-            for name, kw in ablations:
+        for method in ranking.PATH_ABLATIONS:
+            for name, kw in ranking.ablations(ranking.Cell(regime, "clench", method, 0)):
                 info = json.loads((tmp_path / "eval" / regime / "clench" / f"{method}-{name}" / "s0" /
                                    "results.json").read_text())["policy_info"]
                 assert info["mode"] == kw.get("mode", method), (regime, method, name)
-                assert info["decoder_sees_past"] is kw.get("decoder_sees_past", True), (regime, method, name)
+                hidden = regime == "finetune-via-m" or kw.get("decoder_sees_past") is False
+                assert info["decoder_sees_past"] is not hidden, (regime, method, name)
     md = (tmp_path / "results.md").read_text()
     assert "## finetune-deep" in md and "## The pretrained base by itself" in md and "What the context token" in md
 
@@ -213,7 +228,7 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
             ckpt.unlink()
     monkeypatch.setattr(experiments, "launch", lambda *a: pytest.fail("trained again"))
     assert main(argv) == 0
-    assert "8 run(s), 8 already done" in capsys.readouterr().out
+    assert "10 run(s), 10 already done" in capsys.readouterr().out
 
 
 def test_runs_on_parts_of_the_grid_add_up_in_its_protocol_record(tmp_path):

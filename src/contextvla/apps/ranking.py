@@ -9,6 +9,10 @@ same recipe: ``cpu-demo``'s 1500 steps, batch 32, AdamW 1e-3 with warmup and cos
   ``init_from`` from the **base**, a single-frame policy pretrained on a mixture of every built-in
   task with randomized variants (colours, camera pose, instruction wording); single, full,
   contextvla and drop. This is the paper's regime at CPU scale (pi0_base -> pi0 + ContextVLA).
+- ``finetune-via-m``: contextvla and drop as in ``finetune-deep``, with the action decoder kept from
+  the past frames' keys (``decoder_sees_past=False``): the past reaches the actions only through ``m``
+  (contextvla) and the current frame's attention in blocks < n (both). Added after the first
+  ``finetune-deep`` cells showed their contextvla policies reading the past directly, not through m.
 - ``scratch-deep``: contextvla and drop, the same ``deep`` policy from random init (depth without
   pretraining).
 - ``scratch-demo``: contextvla and drop, the 4-block ``demo`` policy from random init (the regime of
@@ -101,6 +105,10 @@ STEPS = 1500
 REGIMES: dict[str, Regime] = {
     "finetune-deep": Regime("finetune-deep", "cpu-deep", STEPS, True, ("single", "full", "contextvla", "drop"), (),
                             "deep policy (12 blocks, n=2) fine-tuned from the base"),
+    "finetune-via-m": Regime("finetune-via-m", "cpu-deep", STEPS, True, ("contextvla", "drop"),
+                             ("policy.decoder_sees_past=false",),
+                             "finetune-deep with the action decoder kept from the past frames' keys: the past reaches "
+                             "it only through m (contextvla) or the current tokens (both)"),
     "scratch-deep": Regime("scratch-deep", "cpu-deep", STEPS, False, ("contextvla", "drop"), (),
                            "deep policy (12 blocks, n=2) from random init"),
     "scratch-demo": Regime("scratch-demo", "cpu-demo", STEPS, False, ("contextvla", "drop"), (),
@@ -247,8 +255,21 @@ def inspected(s: Settings, c: Cell) -> bool:
     return bool(rec) and masked.get("seeds") == s.eval_seeds
 
 
+def ablations(c: Cell) -> list[tuple[str, dict[str, Any]]]:
+    """The cell's :data:`PATH_ABLATIONS` that change what its run computes (a regime may already have
+    closed a path: in ``finetune-via-m`` only ``m-masked`` is new for contextvla, nothing for drop)."""
+    hidden = "policy.decoder_sees_past=false" in REGIMES[c.regime].overrides
+    seen, out = {(c.method, hidden)}, []
+    for name, kw in PATH_ABLATIONS.get(c.method, ()):
+        effect = (kw.get("mode", c.method), hidden or kw.get("decoder_sees_past", True) is False)
+        if effect not in seen:
+            seen.add(effect)
+            out.append((name, kw))
+    return out
+
+
 def missing_ablations(s: Settings, c: Cell) -> list[tuple[str, dict[str, Any]]]:
-    return [(name, kw) for name, kw in PATH_ABLATIONS.get(c.method, ())
+    return [(name, kw) for name, kw in ablations(c)
             if read_json(eval_dir(s, c, name) / "results.json").get("seeds") != s.eval_seeds]
 
 

@@ -23,6 +23,7 @@ PAIRS = (("contextvla", "drop"), ("contextvla", "full"), ("contextvla", "single"
          ("full", "single"), ("drop", "single"))
 ACROSS = (  # (what it isolates, method, regime A, regime B)
     ("pretraining", "finetune-deep", "scratch-deep"),
+    ("the decoder's direct view of the past", "finetune-deep", "finetune-via-m"),
     ("depth", "scratch-deep", "scratch-demo"),
 )
 
