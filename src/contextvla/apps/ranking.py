@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from .experiments import TrainRun, TrainRunError, evaluated, read_json, train_command
+from .path_ablations import PATH_ABLATIONS, effective_ablations
 
 # The memory tasks of the grid: the phase of the task (pnp-twice), a count (clench), a cue seen before
 # (cue-place). cover-stack is left out: no policy learnt to cover the cube (docs/results.md), so it
@@ -67,12 +68,6 @@ EVAL_SEED = 10_000
 FRAMES, N = 8, 2
 DEMOS = 120  # demonstrations per fine-tuning task (generation seed 0), as in `reproduce`
 EVAL_MAX_STEPS: int | None = None  # None: the task's episode length (tests shorten it)
-# Per method: (name, config overrides) of the evaluations with one path from the past closed.
-PATH_ABLATIONS: dict[str, tuple[tuple[str, dict[str, Any]], ...]] = {
-    "contextvla": (("m-masked", {"mode": "drop"}), ("past-hidden", {"decoder_sees_past": False}),
-                   ("m-masked-past-hidden", {"mode": "drop", "decoder_sees_past": False})),
-    "drop": (("past-hidden", {"decoder_sees_past": False}),),
-}
 
 
 @dataclass(frozen=True)
@@ -256,16 +251,9 @@ def inspected(s: Settings, c: Cell) -> bool:
 
 
 def ablations(c: Cell) -> list[tuple[str, dict[str, Any]]]:
-    """The cell's :data:`PATH_ABLATIONS` that change what its run computes (a regime may already have
-    closed a path: in ``finetune-via-m`` only ``m-masked`` is new for contextvla, nothing for drop)."""
-    hidden = "policy.decoder_sees_past=false" in REGIMES[c.regime].overrides
-    seen, out = {(c.method, hidden)}, []
-    for name, kw in PATH_ABLATIONS.get(c.method, ()):
-        effect = (kw.get("mode", c.method), hidden or kw.get("decoder_sees_past", True) is False)
-        if effect not in seen:
-            seen.add(effect)
-            out.append((name, kw))
-    return out
+    """The cell's path ablations that change what its run computes (a regime may already have closed a
+    path: in ``finetune-via-m`` only ``m-masked`` is new for contextvla, nothing for drop)."""
+    return effective_ablations(c.method, "policy.decoder_sees_past=false" in REGIMES[c.regime].overrides)
 
 
 def missing_ablations(s: Settings, c: Cell) -> list[tuple[str, dict[str, Any]]]:

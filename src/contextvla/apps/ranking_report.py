@@ -18,6 +18,8 @@ from typing import Any
 from ..eval.seed_stats import paired_seed_bootstrap, seed_summary
 from ..eval.stats import mcnemar_exact_p
 from .experiments import read_json
+from .path_ablations import PATH_ABLATIONS
+from .path_ablations import names as ablation_names
 
 PAIRS = (("contextvla", "drop"), ("contextvla", "full"), ("contextvla", "single"), ("drop", "full"),
          ("full", "single"), ("drop", "single"))
@@ -70,8 +72,6 @@ def collect(out: Path) -> dict[str, Any]:
 
 def _paths(task_dir: Path, method: str, seed: int, plain: list[bool], eval_seeds: list[int]) -> dict[str, Any]:
     """The run's path ablations found on disk: successes and McNemar's exact p against the plain run."""
-    from .ranking import PATH_ABLATIONS
-
     out = {}
     for name, _ in PATH_ABLATIONS.get(method, ()):
         got = _successes(task_dir / f"{method}-{name}" / f"s{seed}" / "results.json", eval_seeds)
@@ -252,9 +252,7 @@ def markdown(data: dict[str, Any], nums: dict[str, Any]) -> str:
                          f"| {probe} |")
         lines.append("")
     if any(set(d["ablations"]) - {"m-masked"} for d in data.get("paths", [])):
-        from .ranking import PATH_ABLATIONS
-
-        names = list(dict.fromkeys(n for abl in PATH_ABLATIONS.values() for n, _ in abl))
+        names = ablation_names()
         lines += ["## Which path the past takes to the actions (the same weights, one path closed)", "",
                   "m-masked: nothing attends to m (`mode=drop`); past-hidden: the action decoder attends to no "
                   "past-frame key in blocks < n (`decoder_sees_past=false`); m-masked-past-hidden (and "
@@ -331,9 +329,7 @@ def plot_paths(data: dict[str, Any], path: Path) -> Path | None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from .ranking import PATH_ABLATIONS
-
-    names = ["run", *dict.fromkeys(n for abl in PATH_ABLATIONS.values() for n, _ in abl)]
+    names = ["run", *ablation_names()]
     colors = {"run": "#444444", "m-masked": "#1f77b4", "past-hidden": "#ff7f0e", "m-masked-past-hidden": "#2ca02c"}
     fig, ax = plt.subplots(figsize=(max(5.0, 0.9 * len(rows) + 1.5), 3.6), dpi=120)
     width = 0.8 / len(names)
