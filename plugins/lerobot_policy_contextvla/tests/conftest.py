@@ -11,7 +11,14 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
+
+# Bitwise checks (a policy saved and reloaded predicts the same bytes) need MKL to compute the same way
+# whatever the buffers' memory alignment: on AVX-512 CPUs its default kernels do not (a reloaded pi0 differed
+# by 1e-6 with equal weights); conditional numerical reproducibility on the AVX2 path does. Read by MKL when
+# it starts, so before torch is imported.
+os.environ.setdefault("MKL_CBWR", "AVX2")
+
+import torch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[3]
 SIM_ENV = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "egl")}
