@@ -29,8 +29,8 @@ from ..mikasa import catalog
 
 # Three kinds of memory, each with an oracle that runs offline (docs/mikasa.md "Env ids").
 FAMILIES = {
-    "SeqOfColors3-VLA-v0": "order: colours shown at the start, touched in that order ~150 steps later",
-    "BunchOfColors3-VLA-v0": "a set: the colours shown, touched in any order",
+    "SeqOfColors3-VLA-v0": "a set shown one colour at a time (1-5 steps each): touch those 3 of 9, any order",
+    "BunchOfColors3-VLA-v0": "a set shown at once (for 1-5 steps): touch those 3 of 9, any order",
     "RememberShape3-Long-VLA-v0": "an object property over a long delay (600-step episodes)",
 }
 METHODS = ("single", "contextvla", "drop", "mem")  # full where the budget allows: --methods ...,full
@@ -43,7 +43,7 @@ class Recipe:
     preset: str = "cpu-demo"  # train preset: batch 32, AdamW 1e-3, warmup, cosine; the `demo` policy
     steps: int = 3000
     frames: int = 8  # history frames of the multi-frame methods (single: one)
-    frame_stride: int = 24  # 8 x 24 steps = 8.4 s at 20 Hz: SeqOfColors3's cue ends by step ~10
+    frame_stride: int = 24  # 8 x 24 steps = 8.4 s at 20 Hz, about an episode (docs/mikasa.md, "Campaign")
     compress_layer: int = 2
     n_action_steps: int = 5
     max_text_len: int = 48  # the instructions are 20-30 words

@@ -33,20 +33,20 @@ observation the action t was taken from (LeRobot's convention).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import os
+import runpy
 import shutil
-import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from . import catalog, records
-
-REPLAY = ("import sys, warnings; warnings.simplefilter('ignore'); import mikasa_robo_suite.vla.memory_envs; "
-          "from mani_skill.trajectory.replay_trajectory import main, parse_args; main(parse_args(sys.argv[1:]))")
 
 
 def planner_script(env_id: str) -> Path:
@@ -55,43 +55,88 @@ def planner_script(env_id: str) -> Path:
     return Path(collector.planner_script_for_env(env_id))
 
 
-def _run(cmd: list[str], cwd: Path, timeout: float, what: str, heartbeat: float = 20.0) -> None:
-    """Run a step of the pipeline as a subprocess, printing a heartbeat record while it runs."""
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    t0 = time.monotonic()
-    while True:
-        try:
-            output, _ = proc.communicate(timeout=heartbeat)
-            break
-        except subprocess.TimeoutExpired:
-            if time.monotonic() - t0 > timeout:
-                proc.kill()
-                proc.communicate()
-                raise RuntimeError(f"{what} ran past {timeout:.0f} s") from None
-            records.emit("step", what=what, t=round(time.monotonic() - t0))
-    if proc.returncode != 0:
-        tail = " | ".join(ln for ln in (output or "").strip().splitlines()[-4:])
-        raise RuntimeError(f"{what} failed (exit {proc.returncode}): {tail}")
+class _Watchdog:
+    """A stage run inside this process: heartbeat records while it runs; past ``timeout`` the seed's
+    failure record is printed and the process ends (the supervisor goes on with the seeds left)."""
+
+    def __init__(self, env_id: str, seed: int, what: str, timeout: float, heartbeat: float = 20.0):
+        self.env_id, self.seed, self.what, self.timeout, self.heartbeat = env_id, seed, what, timeout, heartbeat
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _watch(self) -> None:
+        t0 = time.monotonic()
+        while not self._stop.wait(self.heartbeat):
+            t = time.monotonic() - t0
+            if t > self.timeout:
+                records.emit("episode", env_id=self.env_id, seed=self.seed, success=False, stage=self.what,
+                             error=f"{self.what} ran past {self.timeout:.0f} s")
+                os._exit(records.RESTART_EXIT)  # the supervisor goes on with the seeds left
+            records.emit("step", env_id=self.env_id, seed=self.seed, what=self.what, t=round(t))
+
+    def __enter__(self) -> _Watchdog:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+@contextlib.contextmanager
+def _argv(argv: list[str]):
+    saved = sys.argv
+    sys.argv = argv
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def _call_main(what: str, fn) -> None:
+    """Run a benchmark entry point in this process; a non-zero ``SystemExit`` is a failure naming ``what``."""
+    try:
+        fn()
+    except SystemExit as e:
+        if e.code not in (None, 0):
+            raise RuntimeError(f"{what} exited with status {e.code} (its output is in the demos log)") from None
 
 
 def plan(env_id: str, seed: int, work: Path, timeout: float) -> Path:
-    _run([sys.executable, str(planner_script(env_id)), "--env-id", env_id, "--seed", str(seed), "--save-trajectory",
-          "1", "--save-video", "0", "--trajectory-dir", str(work), "--trajectory-name", "trajectory"],
-         work, timeout, "the oracle (planner script)")
+    script = planner_script(env_id)
+    argv = [str(script), "--env-id", env_id, "--seed", str(seed), "--save-trajectory", "1", "--save-video", "0",
+            "--trajectory-dir", str(work), "--trajectory-name", "trajectory"]
+    what = "the oracle (planner script)"
+    with _Watchdog(env_id, seed, what, timeout), _argv(argv):
+        _call_main(what, lambda: runpy.run_path(str(script), run_name="__main__"))
     h5 = work / "trajectory.h5"
     if not h5.is_file():
         raise RuntimeError("the oracle wrote no trajectory.h5")
     return h5
 
 
-def convert(raw_h5: Path, timeout: float) -> np.ndarray:
-    import h5py
+def _source_env_without_cameras(meta: Path) -> None:
+    """The recorded env kwargs say ``obs_mode="rgb"`` (the oracle script fixes it), so replay_trajectory's source
+    env would render both 128 px cameras at every step of the conversion (~80% of its time) for observations
+    it never reads: the conversion follows the joint targets and reads the end-effector pose from the physics.
+    Rendering changes no physics state (``state_max_diff``), so the source env is made without cameras; the
+    converted actions are bitwise those of the rendering replay (checked on recorded seeds, docs/mikasa.md)."""
+    data = json.loads(meta.read_text())
+    data["env_info"]["env_kwargs"]["obs_mode"] = "none"
+    meta.write_text(json.dumps(data))
 
-    _run([sys.executable, "-c", REPLAY, "--traj-path", str(raw_h5), "--target-control-mode", catalog.CONTROL_MODE,
-          "--obs-mode", "none", "--save-traj", "--allow-failure"], raw_h5.parent, timeout,
-         "ManiSkill's replay_trajectory (pd_joint_pos -> pd_ee_delta_pose)")
+
+def convert(env_id: str, seed: int, raw_h5: Path, timeout: float) -> np.ndarray:
+    import h5py
+    import mikasa_robo_suite.vla.memory_envs  # noqa: F401 (registers the env ids)
+    from mani_skill.trajectory import replay_trajectory
+
+    what = "ManiSkill's replay_trajectory (pd_joint_pos -> pd_ee_delta_pose)"
+    _source_env_without_cameras(raw_h5.with_suffix(".json"))
+    args = replay_trajectory.parse_args(["--traj-path", str(raw_h5), "--target-control-mode", catalog.CONTROL_MODE,
+                                         "--obs-mode", "none", "--save-traj", "--allow-failure"])
+    with _Watchdog(env_id, seed, what, timeout):
+        _call_main(what, lambda: replay_trajectory.main(args))
     out = raw_h5.with_name(f"{raw_h5.stem}.none.{catalog.CONTROL_MODE}.physx_cpu.h5")
     if not out.is_file():
         raise RuntimeError(f"replay_trajectory wrote no {out.name}")
@@ -138,7 +183,7 @@ def planned_actions(env_id: str, seed: int, out_dir: Path, timeouts: dict, rec: 
         rec["seconds"]["plan"] = round(time.perf_counter() - t, 1)
         rec["stage"] = "convert"
         t = time.perf_counter()
-        actions = convert(raw, timeouts["convert"])
+        actions = convert(env_id, seed, raw, timeouts["convert"])
         rec["seconds"]["convert"] = round(time.perf_counter() - t, 1)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -22,6 +22,9 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 PREFIX = "@mikasa "  # marks our lines among whatever the benchmark's libraries print
+# The exit status of a side process that printed the record of the item it was on and cannot go on (e.g. a
+# stage stuck past its timeout): the supervisor starts a fresh process on the items left, failing none of them.
+RESTART_EXIT = 75
 
 
 def emit(kind: str, **fields: Any) -> None:

@@ -188,6 +188,12 @@ def supervise(items: Sequence[Any], argv: Callable[[Sequence[Any]], list[str]], 
         if stop:
             out += [fail(item, stop[0]) for item in left]
             break
+        if left and not run.ok and run.returncode == records.RESTART_EXIT:  # it ended between items
+            restarts += 1
+            if max_restarts is not None and restarts > max_restarts:
+                out += [fail(item, f"gave up after {restarts} side-process restarts") for item in left]
+                break
+            continue
         if left and not run.ok:
             tail = run.log_tail()
             out.append(fail(left.pop(0), run.reason + (f"; log: {tail}" if tail else "")))
