@@ -148,3 +148,35 @@ def test_oracle_episodes_convert_to_lerobot(tmp_path):
     assert item["observation.images.front"].shape == (2, 3, 32, 32) and item["action"].shape == (3, 7)
     with np.load(paths[0]) as z:
         np.testing.assert_allclose(item["action"][0].numpy(), z["action"][0], atol=1e-6)
+
+
+def _blob_episode(path: Path, n: int = 4) -> tuple[int, int]:
+    """An oracle episode whose front camera shows a 3x2-pixel pure-blue cube on an orange table (MIKASA at 64 px)."""
+    front = np.zeros((n, 64, 64, 3), np.uint8)
+    front[...] = (190, 100, 60)
+    front[:, 36:38, 31:34] = (3, 3, 203)
+    np.savez(path, front=front, wrist=front.copy(), state=np.zeros((n, 7), np.float32),
+             action=np.zeros((n, 7), np.float32), reward=np.zeros(n, np.float32), success=np.arange(n) == n - 1,
+             task=np.array("touch the blue cube"), env_id=np.array(ENV_ID), seed=np.array(0),
+             image_size=np.array(64), state_max_diff=np.array(0.0))
+    return 36, 31
+
+
+def test_demonstration_videos_keep_the_colour_of_a_cube_a_few_pixels_wide(tmp_path):
+    from contextvla.data import MultiFrameDataset
+    from contextvla.mikasa.convert import write_dataset
+
+    raw = tmp_path / "seed_0.npz"
+    r, c = _blob_episode(raw)
+    decoded = {}
+    for fmt in ("yuv444p", "yuv420p"):
+        out = write_dataset([raw], tmp_path / fmt, pix_fmt=fmt)
+        info = json.loads((out / "meta" / "info.json").read_text())
+        assert info["features"]["observation.images.front"]["info"]["video.pix_fmt"] == fmt
+        img = MultiFrameDataset(out, num_frames=1, action_horizon=1)[1]["observation.images.front"][0]
+        decoded[fmt] = (img[:, r:r + 2, c:c + 3].mean(dim=(1, 2)) * 255).numpy()
+    assert np.abs(decoded["yuv444p"] - (3, 3, 203)).max() < 30  # still blue
+    assert np.abs(decoded["yuv420p"] - (3, 3, 203)).max() > 60  # the writer's default smears it into the table
+    default = write_dataset([raw], tmp_path / "default")
+    assert json.loads((default / "meta" / "info.json").read_text())["features"]["observation.images.front"][
+        "info"]["video.pix_fmt"] == "yuv444p"

@@ -24,7 +24,7 @@ def fake_demos(calls):
     def make(env_ids, episodes, out, **kw):
         from contextvla.mikasa.convert import write_dataset
 
-        calls.append((tuple(env_ids), episodes, kw["image_size"]))
+        calls.append((tuple(env_ids), episodes, kw["image_size"], kw["pix_fmt"]))
         rng = np.random.default_rng(0)
         paths = []
         for seed in range(episodes):
@@ -39,7 +39,7 @@ def fake_demos(calls):
                      env_id=np.array(env_ids[0]), seed=np.array(seed), image_size=np.array(size),
                      state_max_diff=np.array(0.0))
             paths.append(p)
-        return write_dataset(paths, out, overwrite=kw.get("overwrite", False))
+        return write_dataset(paths, out, overwrite=kw.get("overwrite", False), pix_fmt=kw["pix_fmt"])
 
     return make
 
@@ -55,7 +55,7 @@ def test_campaign_demos_train_evaluate_report_then_resume(fake_side, tmp_path):
     fake_side.setattr(demos, "make_demos", fake_demos(calls))
     s = settings(tmp_path / "camp")
     md = campaign.run_campaign(s)
-    assert calls == [((ENV_ID,), 2, 32)]
+    assert calls == [((ENV_ID,), 2, 32, "yuv444p")]
     for m in ("single", "contextvla"):
         res = json.loads((tmp_path / "camp" / "eval" / ENV_ID / m / "s0" / "results.json").read_text())
         assert res["seeds"] == [catalog.START_SEED, catalog.START_SEED + 1]
@@ -78,6 +78,14 @@ def test_campaign_demos_train_evaluate_report_then_resume(fake_side, tmp_path):
     other.recipe = campaign.Recipe(**{**RECIPE.__dict__, "steps": 3})
     with pytest.raises(campaign.CampaignError, match="recipe"):
         campaign.run_campaign(other)
+
+    # so is a dataset whose videos were written in another pixel format (the raw episodes would be reused)
+    info_path = tmp_path / "camp" / "data" / ENV_ID / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["features"]["observation.images.front"]["info"]["video.pix_fmt"] = "yuv420p"
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(campaign.CampaignError, match="yuv420p/yuv444p videos, the recipe yuv444p"):
+        campaign.ensure_demos(s, ENV_ID)
 
 
 def test_campaign_refuses_ids_without_an_oracle_and_unknown_methods():

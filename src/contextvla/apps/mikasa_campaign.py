@@ -48,6 +48,7 @@ class Recipe:
     n_action_steps: int = 5
     max_text_len: int = 48  # the instructions are 20-30 words
     image_size: int = 64
+    video_pix_fmt: str = "yuv444p"  # the dataset's videos: 4:2:0 smears the cue cubes' colour (mikasa.convert)
     demos: int = 100
     max_attempts: int = 200
     eval_episodes: int = catalog.EPISODES_PER_TASK
@@ -154,10 +155,15 @@ def ensure_demos(s: Settings, env_id: str) -> Path:
         if info["total_episodes"] != s.recipe.demos:
             raise CampaignError(f"{path} holds {info['total_episodes']} demonstrations, the recipe {s.recipe.demos}: "
                                 "remove it or use another --out")
+        fmts = {f.get("info", {}).get("video.pix_fmt") for f in info["features"].values() if f["dtype"] == "video"}
+        if fmts != {s.recipe.video_pix_fmt}:
+            raise CampaignError(f"{path} holds {'/'.join(sorted(map(str, fmts)))} videos, the recipe "
+                                f"{s.recipe.video_pix_fmt}: remove it (its raw episodes are reused) or use "
+                                "another --out")
         return path
     print(f"[demos] {env_id}: {s.recipe.demos} oracle demonstrations at {s.recipe.image_size} px")
     return make_demos([env_id], s.recipe.demos, path, max_attempts=s.recipe.max_attempts,
-                      image_size=s.recipe.image_size, overwrite=True)
+                      image_size=s.recipe.image_size, overwrite=True, pix_fmt=s.recipe.video_pix_fmt)
 
 
 def evaluate(s: Settings, c: Cell) -> None:

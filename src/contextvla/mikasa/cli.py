@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     de.add_argument("--seed", type=int, default=0, help="first oracle seed (default 0; evaluation uses 4242424242+)")
     de.add_argument("--max-attempts", type=int, default=None, help="seeds tried per env id (default 2 x episodes)")
     de.add_argument("--image-size", type=int, default=64, help="rendered camera size (default 64; benchmark 128)")
+    de.add_argument("--video-pix-fmt", default=None,
+                    help="the videos' pixel format (default yuv444p: 4:2:0 smears the colour of 2-3 px cubes)")
     de.add_argument("--out", type=Path, required=True, help="the LeRobot dataset to write")
     de.add_argument("--raw", type=Path, default=None, help="raw episodes folder (default OUT.raw; reused)")
     de.add_argument("--overwrite", action="store_true")
@@ -107,7 +109,8 @@ def _demos(args) -> int:
 
     try:
         make_demos(args.env_id, args.episodes, args.out, seed=args.seed, max_attempts=args.max_attempts,
-                   image_size=args.image_size, raw=args.raw, overwrite=args.overwrite, idle_timeout=args.idle_timeout)
+                   image_size=args.image_size, raw=args.raw, overwrite=args.overwrite, idle_timeout=args.idle_timeout,
+                   pix_fmt=args.video_pix_fmt)
     except DemoError as e:
         print(f"error: {e}", file=sys.stderr)
         return e.code

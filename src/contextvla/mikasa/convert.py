@@ -11,6 +11,11 @@ benchmark's collector cuts them). ``meta/info.json`` declares the conventions
 (``catalog.conventions``: upright images, ``+1=open``, ``ee_delta_pose``, 20 fps) and records under
 ``contextvla.mikasa`` each episode's env id and seed, the render size and the largest physical-state
 difference between the rendered and the state-only replays.
+
+Videos are h264 in ``yuv444p`` by default (``PIX_FMT``), not the writer's ``yuv420p``: the MIKASA colour tasks
+hinge on cubes 2-3 pixels wide at 64 px, and 4:2:0 keeps one colour sample per 2x2 pixels, so it decodes
+SeqOfColors3's cyan cue cube (3, 203, 203) as (128, 150, 129) and the blue one (3, 3, 203) as (57, 9, 55);
+4:4:4 gives (18, 200, 180) and (12, 8, 198) at ~8% more bytes (docs/mikasa.md).
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from . import catalog
+
+PIX_FMT = "yuv444p"
 
 
 def load_episode(path: str | Path) -> dict:
@@ -44,7 +51,8 @@ def features(image_size: int) -> dict:
     return feats
 
 
-def write_dataset(paths: Sequence[str | Path], out: str | Path, *, overwrite: bool = False) -> Path:
+def write_dataset(paths: Sequence[str | Path], out: str | Path, *, overwrite: bool = False,
+                  pix_fmt: str = PIX_FMT) -> Path:
     """Write the episodes in ``paths`` (in that order) to a LeRobot v3 dataset at ``out``."""
     from ..data import LeRobotWriter
 
@@ -56,7 +64,7 @@ def write_dataset(paths: Sequence[str | Path], out: str | Path, *, overwrite: bo
                      "control_mode": catalog.CONTROL_MODE, "cameras": dict(catalog.CAMERAS),
                      "episodes": [], "source": "mikasa-robo-suite motion-planning oracles (contextvla.mikasa.oracle)"}
     with LeRobotWriter(out, fps=catalog.CONTROL_HZ, features=features(size), robot_type="mikasa_panda_wristcam",
-                       conventions=catalog.conventions(), overwrite=overwrite) as writer:
+                       conventions=catalog.conventions(), overwrite=overwrite, video_pix_fmt=pix_fmt) as writer:
         for path in paths:
             ep = first if path is paths[0] else load_episode(path)
             if ep["front"].shape[1:] != (size, size, 3):

@@ -67,10 +67,10 @@ def raw_dir(out: str | Path) -> Path:
 
 def make_demos(env_ids: Sequence[str], episodes: int, out: str | Path, *, seed: int = 0,
                max_attempts: int | None = None, image_size: int = 64, raw: str | Path | None = None,
-               overwrite: bool = False, idle_timeout: float = 600.0) -> Path:
+               overwrite: bool = False, idle_timeout: float = 600.0, pix_fmt: str | None = None) -> Path:
     """``episodes`` successful oracle demonstrations per env id -> the LeRobot v3 dataset ``out``."""
     from . import catalog
-    from .convert import write_dataset
+    from .convert import PIX_FMT, write_dataset
 
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -102,6 +102,6 @@ def make_demos(env_ids: Sequence[str], episodes: int, out: str | Path, *, seed: 
             raise DemoError(f"{env_id}: only {len(have)} of {episodes} demonstrations (last failure: {last_error})")
         paths[env_id] = have
     order = [p for group in zip(*paths.values()) for p in group]  # interleaved: env 1 ep 0, env 2 ep 0, ...
-    written = write_dataset(order, out, overwrite=overwrite)
+    written = write_dataset(order, out, overwrite=overwrite, pix_fmt=pix_fmt or PIX_FMT)
     print(f"wrote {len(order)} episodes to {written} (LeRobot v3; raw episodes in {raw})")
     return written
