@@ -82,3 +82,20 @@ def test_a_side_process_that_asks_for_a_restart_between_items_fails_none_of_them
                             fail=lambda s, why: {"kind": "episode", "seed": s, "success": False, "error": why})
     assert [r["seed"] for r in recs] == [0, 1, 2, 3] and all(r["success"] for r in recs)
     assert recs[1]["pid"] != recs[2]["pid"] and recs[2]["pid"] == recs[3]["pid"]  # a fresh process took 2 and 3
+
+
+def test_episodes_are_written_whole_or_not_at_all(tmp_path):
+    import numpy as np
+
+    path = tmp_path / "seed_3.npz"
+    oracle._write_atomic(path, np.savez, front=np.zeros((2, 4, 4, 3), np.uint8), seed=np.array(3))
+    with np.load(path) as z:
+        assert int(z["seed"]) == 3 and z["front"].shape == (2, 4, 4, 3)
+
+    def killed(f, **kw):  # the process dies while writing
+        f.write(b"PK\x03\x04 half an archive")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        oracle._write_atomic(tmp_path / "seed_4.npz", killed)
+    assert sorted(p.name for p in tmp_path.glob("seed_*.npz")) == ["seed_3.npz"]  # nothing a rerun would reuse

@@ -170,6 +170,15 @@ def replay(env, seed: int, actions: np.ndarray, *, frames: bool) -> dict:
     return out
 
 
+def _write_atomic(path: Path, save, *args, **kwargs) -> None:
+    """``save(file, ...)`` into a hidden part file, then renamed: a process killed mid-write leaves no
+    truncated episode for a later run to reuse (those glob ``seed_*.npz`` / ``seed_*.npy``)."""
+    part = path.with_name(f".{path.name}.part")
+    with open(part, "wb") as f:
+        save(f, *args, **kwargs)
+    os.replace(part, path)
+
+
 def planned_actions(env_id: str, seed: int, out_dir: Path, timeouts: dict, rec: dict) -> np.ndarray:
     """Steps 1-2, or their result kept from an earlier run (``DIR/<env_id>/actions/seed_<seed>.npy``)."""
     cache = out_dir / env_id / "actions" / f"seed_{seed}.npy"
@@ -188,7 +197,7 @@ def planned_actions(env_id: str, seed: int, out_dir: Path, timeouts: dict, rec: 
     finally:
         shutil.rmtree(work, ignore_errors=True)
     cache.parent.mkdir(parents=True, exist_ok=True)
-    np.save(cache, actions)
+    _write_atomic(cache, np.save, actions)
     return actions
 
 
@@ -214,7 +223,7 @@ def make_demo(env_id: str, seed: int, out_dir: Path, envs: dict, timeouts: dict)
             raise RuntimeError(f"rendered replay missed success (state max diff {diff:g} vs the state-only replay)")
         path = out_dir / env_id / f"seed_{seed}.npz"
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, front=np.stack(wet["front"]), wrist=np.stack(wet["wrist"]),
+        _write_atomic(path, np.savez, front=np.stack(wet["front"]), wrist=np.stack(wet["wrist"]),
                  state=np.stack(wet["state"]).astype(np.float32), action=actions[:n].astype(np.float32),
                  reward=np.asarray(wet["reward"], np.float32), success=np.asarray(wet["success"], bool),
                  task=np.array(wet["task"]), env_id=np.array(env_id), seed=np.array(seed, np.int64),
