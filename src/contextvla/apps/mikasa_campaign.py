@@ -30,8 +30,9 @@ from ..mikasa import catalog
 # Three kinds of memory, each with an oracle that runs offline (docs/mikasa.md "Env ids").
 FAMILIES = {
     # its docstring and instruction say "any order"; its success code (wrong_order_touched) demands the cue's order
-    "SeqOfColors3-VLA-v0": "a sequence shown one colour at a time (1-5 steps each): those 3 of 9 in order, then the button",
-    "BunchOfColors3-VLA-v0": "a set shown at once (for 1-5 steps): touch those 3 of 9 in any order, then the button",
+    "SeqOfColors3-VLA-v0": "a sequence shown one colour at a time (1-5 steps each): those 3 of 9 in order, "
+                           "then a button",
+    "BunchOfColors3-VLA-v0": "a set shown at once (for 1-5 steps): touch those 3 of 9 in any order, then a button",
     "RememberShape3-Long-VLA-v0": "an object property over a long delay (600-step episodes)",
 }
 METHODS = ("single", "contextvla", "drop", "mem")  # full where the budget allows: --methods ...,full
