@@ -155,28 +155,46 @@ def dataset_features(env) -> dict[str, dict[str, Any]]:
     return features
 
 
-def _ordered_results(args_list_iter, workers: int):
-    """Yield ``rollout_expert`` results in submission order, ``workers`` processes in parallel."""
+def _ordered_results(args_list_iter, workers: int, fn=None):
+    """Yield ``fn(*args)`` (default ``rollout_expert``) in submission order, ``workers`` processes in parallel,
+    at most ``2 * workers`` tasks ahead. Stopped early (the caller closes the generator once it has enough
+    episodes) it waits for the tasks in flight, then closes the pool. It does not ``terminate`` it:
+    ``Pool.terminate`` kills workers that may be sending a result, which leaves the result queue's lock held,
+    and the pool's shutdown then waits on that lock forever (it hung the test suite on a loaded machine).
+    Only an interrupt (Ctrl-C) terminates."""
+    fn = rollout_expert if fn is None else fn
     if workers <= 1:  # in this process (its GL settings are left as they are)
         for args in args_list_iter:
-            yield rollout_expert(*args)
+            yield fn(*args)
         return
     import multiprocessing as mp
 
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, initializer=_worker_init) as pool:
-        pending: deque = deque()
+    pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)
+    pending: deque = deque()
+    interrupted = False
+    try:
         it = iter(args_list_iter)
         for args in it:
-            pending.append(pool.apply_async(rollout_expert, args))
+            pending.append(pool.apply_async(fn, args))
             if len(pending) >= 2 * workers:
                 break
         while pending:
             result = pending.popleft().get()
             nxt = next(it, None)
             if nxt is not None:
-                pending.append(pool.apply_async(rollout_expert, nxt))
+                pending.append(pool.apply_async(fn, nxt))
             yield result
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        if interrupted:
+            pool.terminate()
+        else:
+            for r in pending:  # at most 2 x workers rollouts: let them finish rather than kill them mid-send
+                r.wait()
+            pool.close()
+        pool.join()
 
 
 def generate_dataset(
