@@ -62,6 +62,8 @@ def test_campaign_demos_train_evaluate_report_then_resume(fake_side, tmp_path):
         assert [e["success"] for e in res["per_episode"]] == [True, False]  # the fake env: even seeds succeed
         cfg = json.loads((tmp_path / "camp" / "runs" / ENV_ID / m / "s0" / "final" / "config.json").read_text())
         assert cfg["mode"] == m and cfg["frame_stride"] == 1 and cfg["n_action_steps"] == 2
+        rec = json.loads((tmp_path / "camp" / "eval" / ENV_ID / m / "s0" / "train_time.json").read_text())
+        assert rec["seconds"] > 0 and "seed=0" in rec["overrides"]  # kept beside the evaluation: runs/ is not
     assert cfg["num_frames"] == 2 and cfg["compress_layer"] == 1
     assert "| contextvla | 50% [" in md and "(1)" in md  # one success of two, per seed
     saved = json.loads((tmp_path / "camp" / "results.json").read_text())

@@ -3,6 +3,7 @@ what counts as done (records, not checkpoints), the report from records on disk,
 
 import argparse
 import json
+import shutil
 
 import pytest
 
@@ -80,6 +81,15 @@ def test_a_cell_is_done_from_its_records_alone_and_only_with_its_settings(tmp_pa
     assert not ranking.cell_done(s, drop)  # trained, not evaluated
     _fake_eval(ranking.eval_dir(s, drop), [1, 0, 1, 1], s.eval_seeds)
     assert ranking.cell_done(s, drop)  # no checkpoint needed
+    from contextvla.apps.experiments import keep_training_record  # results/ keeps no run directories
+
+    kept = keep_training_record(ranking.run_dir(s, drop), ranking.eval_dir(s, drop))
+    shutil.rmtree(ranking.run_dir(s, drop))  # a fresh clone
+    assert ranking.cell_done(s, drop) and (ranking.eval_dir(s, drop) / "train_time.json").is_file()
+    assert keep_training_record(ranking.run_dir(s, drop), ranking.eval_dir(s, drop)) == kept  # nothing lost
+    moved = tmp_path / "elsewhere"  # the records in another folder (a clone elsewhere): still done there
+    shutil.copytree(tmp_path / "eval", moved / "eval")
+    assert ranking.cell_done(ranking.settings_from_args(_args(out=moved, eval_episodes=4)), drop)
     assert not ranking.cell_done(ranking.settings_from_args(_args(out=tmp_path, eval_episodes=5)), drop)
     other = ranking.settings_from_args(_args(out=tmp_path, eval_episodes=4, overrides=["optimizer.lr=1e-4"]))
     assert not ranking.cell_done(other, drop)  # trained with other settings
@@ -223,9 +233,11 @@ def test_a_small_grid_end_to_end_then_resumed_from_records(tmp_path, monkeypatch
     md = (tmp_path / "results.md").read_text()
     assert "## finetune-deep" in md and "## The pretrained base by itself" in md and "What the context token" in md
 
-    for ckpt in tmp_path.glob("runs/**/model.safetensors"):
-        if "base" not in ckpt.parts:
-            ckpt.unlink()
+    for regime in ranking.REGIMES:  # each run's training record is kept beside its evaluation
+        rec = json.loads((tmp_path / "eval" / regime / "clench" / "drop" / "s0" / "train_time.json").read_text())
+        assert rec["seconds"] > 0 and f"output_dir={tmp_path / 'runs' / regime / 'clench' / 'drop' / 's0'}" in \
+            rec["overrides"]
+    shutil.rmtree(tmp_path / "runs")  # as in a fresh clone: results/ keeps no run directories
     monkeypatch.setattr(experiments, "launch", lambda *a: pytest.fail("trained again"))
     assert main(argv) == 0
     assert "10 run(s), 10 already done" in capsys.readouterr().out

@@ -8,6 +8,8 @@
   interrupted experiment resumes; a failing run raises :class:`TrainRunError` with its name and log tail.
   Each run is claimed (:func:`claim`: a lock file in its directory) while this process trains and finishes
   it, so several processes may share one output folder: a run another one holds is left to it.
+- :func:`keep_training_record`: a copy of a run's training record (its overrides and seconds) beside its
+  evaluation, for experiments whose run directories are not kept (``results/``: only records are).
 - :func:`rate_cell`: the ``k/n (rate%, CI lo-hi)`` cell of a success-rate summary.
 - :func:`plot_training_curves`: the loss curves of several runs in one PNG.
 """
@@ -61,6 +63,28 @@ def evaluated(path: Path, ckpt: Path, seeds: list[int]) -> bool:
     weights = Path(ckpt) / "model.safetensors"
     return bool(data) and data.get("seeds") == seeds and (not weights.is_file()
                                                          or path.stat().st_mtime >= weights.stat().st_mtime)
+
+
+TRAINING_RECORD = "train_time.json"  # train_runs' default ``time_name``
+LOCATION_KEYS = ("dataset.path", "output_dir", "init_from")  # where a run's files are, not how it trains
+
+
+def training_settings(overrides: Sequence[str]) -> list[str]:
+    """A run's command-line settings without the ones that only say where its files live, so that a record
+    still matches its cell after the output folder moved (a fresh clone elsewhere, another --out spelling)."""
+    return [o for o in overrides if o.split("=", 1)[0] not in LOCATION_KEYS]
+
+
+def keep_training_record(run_dir: Path, record_dir: Path) -> dict[str, Any]:
+    """Copy ``run_dir``'s training record into ``record_dir`` (kept where the run directory is not: a fresh
+    clone then knows how a cell was trained without its checkpoints); returns the record, the kept copy
+    when the run directory is gone."""
+    src, dst = Path(run_dir) / TRAINING_RECORD, Path(record_dir) / TRAINING_RECORD
+    rec = read_json(src)
+    if rec and read_json(dst) != rec:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(json.dumps(rec))
+    return rec or read_json(dst)
 
 
 def is_trained(run_dir: Path) -> bool:
@@ -127,7 +151,8 @@ def train_runs(runs: Sequence[TrainRun], *, preset: str, steps: int, common: Seq
         if not is_trained(run.run_dir):
             return False
         saved = read_json(run.run_dir / time_name)
-        if check_settings and "overrides" in saved and saved["overrides"] != cmd[4:]:  # after "train"
+        if check_settings and "overrides" in saved and training_settings(saved["overrides"]) != training_settings(
+                cmd[4:]):  # after "train"
             raise TrainRunError(
                 f"run {run.name!r} in {run.run_dir} was trained with other settings:\n  saved: "
                 f"{' '.join(saved['overrides'])}\n  now:   {' '.join(cmd[4:])}\n"

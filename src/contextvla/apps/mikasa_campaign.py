@@ -186,7 +186,7 @@ def evaluate(s: Settings, c: Cell) -> None:
 
 def run_campaign(s: Settings) -> str:
     from . import mikasa_campaign_report as campaign_report
-    from .experiments import TrainRun, train_runs
+    from .experiments import TrainRun, keep_training_record, train_runs
 
     check_protocol(s)
     cells = plan(s)
@@ -202,6 +202,7 @@ def run_campaign(s: Settings) -> str:
                 c = by_key[tr.name]
                 if not evaluated(s, c):
                     evaluate(s, c)
+                keep_training_record(run_dir(s, c), eval_dir(s, c))  # results/ keeps no run directories
                 campaign_report.write(s.out)
 
             runs = [TrainRun(c.key, data, run_dir(s, c), s.recipe.overrides(c.method, c.seed))

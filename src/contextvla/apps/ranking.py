@@ -56,7 +56,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .experiments import TrainRun, TrainRunError, checkout_id, claim, evaluated, read_json, train_command
+from .experiments import (
+    TRAINING_RECORD,
+    TrainRun,
+    TrainRunError,
+    checkout_id,
+    claim,
+    evaluated,
+    keep_training_record,
+    read_json,
+    train_command,
+    training_settings,
+)
 from .path_ablations import PATH_ABLATIONS, effective_ablations
 
 # The memory tasks of the grid: the phase of the task (pnp-twice), a count (clench), a cue seen before
@@ -236,8 +247,9 @@ def train_run(s: Settings, c: Cell) -> TrainRun:
 def cell_done(s: Settings, c: Cell) -> bool:
     """Evaluated with these seeds (and, for contextvla, inspected), trained with these settings."""
     run = train_run(s, c)
-    saved = read_json(run.run_dir / "train_time.json")
-    if saved.get("overrides") != train_command(run, run.preset, run.steps, (), s.extra)[4:]:
+    saved = read_json(run.run_dir / TRAINING_RECORD) or read_json(eval_dir(s, c) / TRAINING_RECORD)
+    if "overrides" not in saved or training_settings(saved["overrides"]) != training_settings(
+            train_command(run, run.preset, run.steps, (), s.extra)[4:]):
         return False
     if read_json(eval_dir(s, c) / "results.json").get("seeds") != s.eval_seeds:
         return False
@@ -361,13 +373,15 @@ def run_inspect(cmd: list[str]) -> subprocess.CompletedProcess:
 
 
 def finish(s: Settings, c: Cell) -> None:
-    """Evaluate a trained run (and inspect a contextvla one); called as soon as its training ends."""
+    """Evaluate a trained run (and inspect a contextvla one); called as soon as its training ends. The
+    training record is kept beside the evaluation (``results/`` keeps no run directories)."""
     ckpt = run_dir(s, c) / "final"
     if not evaluated(eval_dir(s, c) / "results.json", ckpt, s.eval_seeds):
         if not (ckpt / "model.safetensors").is_file():
             raise RankingError(f"{c.key}: no evaluation and no checkpoint at {ckpt}: train it again (remove "
                                f"{run_dir(s, c)})")
         _evaluate(ckpt, c.task, eval_dir(s, c), s, name=c.method)
+    keep_training_record(run_dir(s, c), eval_dir(s, c))  # after the evaluation, which writes a fresh folder
     if c.method == "contextvla" and not inspected(s, c):
         inspect_run(s, c)
     evaluate_ablations(s, c)
@@ -426,6 +440,9 @@ def run(args: argparse.Namespace) -> int:
             ensure_task_data(s, task)
         if any(REGIMES[r].from_base for r in s.regimes):
             ensure_base(s)
+        for c in cells:  # runs finished by an older driver: their training records beside their evaluations
+            if (eval_dir(s, c) / "results.json").is_file():
+                keep_training_record(run_dir(s, c), eval_dir(s, c))
         todo = [c for c in cells if not cell_done(s, c)]
         by_key = {c.key: c for c in todo}
         gone = {}
